@@ -1,0 +1,5 @@
+"""``python -m faceapp`` is the ``faceapp`` command."""
+
+from faceapp.cli.main import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""The ``faceapp`` command line: argparse over faceapp.pipeline."""

@@ -1,0 +1,1 @@
+"""One module per ``faceapp`` sub-command (see faceapp.cli.main for the protocol)."""

@@ -1,0 +1,76 @@
+"""Per-vertex and per-triangle geometric quantities of triangle meshes and point clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from faceapp.core.types import FloatArray, IntArray, as_points, as_triangles
+
+
+def triangle_normals(vertices, triangles, unit: bool = True) -> FloatArray:
+    """Normals of every triangle (area-weighted, i.e. twice the area long, unless ``unit``).
+
+    vertices  : (n, 3) float
+    triangles : (t, 3) int
+    returns   : (t, 3) float
+    """
+    v = as_points(vertices, "vertices")
+    f = as_triangles(triangles, len(v), "triangles")
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    if not unit:
+        return cross
+    length = np.linalg.norm(cross, axis=1, keepdims=True)
+    return cross / np.where(length > 0, length, 1.0)
+
+
+def triangle_areas(vertices, triangles) -> FloatArray:
+    """(t,) float: area of every triangle."""
+    return 0.5 * np.linalg.norm(triangle_normals(vertices, triangles, unit=False), axis=1)
+
+
+def vertex_normals(vertices, triangles) -> FloatArray:
+    """(n, 3) float: unit area-weighted vertex normals (zero rows for unused vertices).
+
+    vertices  : (n, 3) float
+    triangles : (t, 3) int
+    """
+    v = as_points(vertices, "vertices")
+    weighted = triangle_normals(v, triangles, unit=False)
+    normals = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(normals, np.asarray(triangles)[:, corner], weighted)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / np.where(length > 0, length, 1.0)
+
+
+def point_cloud_normals(points, neighbours: int = 16) -> FloatArray:
+    """(m, 3) float: unit PCA normals of each point's ``neighbours`` nearest points.
+
+    Oriented away from the cloud's centroid (right for a face or head seen from outside).
+    """
+    from scipy.spatial import cKDTree
+
+    p = as_points(points)
+    if len(p) < 3:
+        return np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    k = min(neighbours, len(p))
+    _, index = cKDTree(p).query(p, k=k)
+    local = p[index] - p[index].mean(axis=1, keepdims=True)
+    covariance = np.einsum("mki,mkj->mij", local, local)
+    _, eigenvectors = np.linalg.eigh(covariance)
+    normals = eigenvectors[:, :, 0]
+    outward = p - p.mean(axis=0)
+    normals *= np.where(np.einsum("ij,ij->i", normals, outward) < 0, -1.0, 1.0)[:, None]
+    return normals
+
+
+def triangle_adjacency_edges(triangles) -> tuple[IntArray, IntArray]:
+    """Unique undirected edges of a triangle mesh and, per edge, how many triangles use it.
+
+    triangles : (t, 3) int
+    returns   : ((e, 2) int sorted pairs, (e,) int counts)
+    """
+    f = np.asarray(triangles, dtype=np.int64)
+    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    edges, counts = np.unique(pairs, axis=0, return_counts=True)
+    return edges, counts

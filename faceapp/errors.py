@@ -1,0 +1,52 @@
+"""Errors faceapp raises for bad input: each carries a one-line, user-facing reason.
+
+The CLI prints ``str(error)`` on one line and exits 1; the GUI shows it in a message box.
+Anything else escaping is a bug.
+"""
+
+from __future__ import annotations
+
+
+class FaceappError(Exception):
+    """Base of every error that is the input's fault, not faceapp's."""
+
+
+class MeshLoadError(FaceappError):
+    """A mesh or point-cloud file cannot be read (the message names the file and the reason)."""
+
+    def __init__(self, path, reason: str):
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+class UnknownFormatError(MeshLoadError):
+    """The file's extension or content is no format faceapp reads."""
+
+
+class EmptyMeshError(MeshLoadError):
+    """The file holds no vertices (or no usable faces and no points)."""
+
+
+class MeshTooLargeError(MeshLoadError):
+    """The file would need more memory than this machine has."""
+
+
+class MeshWriteError(FaceappError):
+    """A mesh cannot be written (unsupported attribute for the format, unwritable folder...)."""
+
+
+class LandmarkError(FaceappError):
+    """A landmark file or set is unusable (malformed, unknown names, missing, wild positions)."""
+
+
+class RegistrationError(FaceappError):
+    """The template cannot be fitted to the target with the given input."""
+
+
+class TemplateError(FaceappError):
+    """The shipped template resources are missing or inconsistent."""
+
+
+class ExportError(FaceappError):
+    """An export failed (nothing partial is left behind)."""

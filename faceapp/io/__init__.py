@@ -1,0 +1,1 @@
+"""Files <-> core types: meshes, landmarks, template resources, AU sets, exports."""

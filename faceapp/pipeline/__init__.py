@@ -1,0 +1,1 @@
+"""The whole job, headless: what the CLI and the GUI both drive."""

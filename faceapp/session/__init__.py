@@ -1,0 +1,1 @@
+"""The document: landmarks, registration runs, AU library, timeline. Evented, undoable, no Qt."""

@@ -1,0 +1,1 @@
+"""Developer tools (e.g. ``python -m faceapp.tools.build_template``)."""
