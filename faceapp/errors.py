@@ -32,6 +32,26 @@ class MeshTooLargeError(MeshLoadError):
     """The file would need more memory than this machine has."""
 
 
+class MeshFileError(MeshLoadError):
+    """The path is missing, a folder, or cannot be opened."""
+
+
+class MeshFormatError(MeshLoadError):
+    """The content is malformed for its format (syntax, wrong counts, bad encoding...)."""
+
+
+class TruncatedMeshError(MeshFormatError):
+    """The file ends before the data its header or structure announces."""
+
+
+class FaceIndexError(MeshFormatError):
+    """A face refers to a vertex that does not exist (the message names the face or line)."""
+
+
+class NonFiniteCoordinatesError(MeshLoadError):
+    """Vertex coordinates are NaN or infinite (the message says how many)."""
+
+
 class MeshWriteError(FaceappError):
     """A mesh cannot be written (unsupported attribute for the format, unwritable folder...)."""
 
