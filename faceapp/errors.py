@@ -70,3 +70,11 @@ class TemplateError(FaceappError):
 
 class ExportError(FaceappError):
     """An export failed (nothing partial is left behind)."""
+
+
+class CurveError(FaceappError):
+    """AU temporal curve parameters are unusable (onset after peak, amplitude out of range...)."""
+
+
+class EmotionSetError(FaceappError):
+    """An emotion set (file or data) is unusable (malformed, unknown version or AU keys, bad curve)."""
