@@ -1,0 +1,273 @@
+"""Closest points on a target surface (triangle mesh, polygon mesh or point cloud) and their filters.
+
+A :class:`SurfaceIndex` is built once per target. For a mesh it samples the surface densely
+and deterministically (area-uniform: every triangle gets ``m * m`` samples on a regular
+barycentric grid, ``m`` growing with its area, at least its centroid) into a
+``scipy.spatial.cKDTree``; a query takes the triangles of the ``k`` nearest samples as
+candidates and projects exactly onto them (``trimesh.triangles.closest_point``). This is exact
+on meshes of any density: a sparse 468-vertex mask gets many samples per triangle, a
+1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
+(:func:`faceapp.core.geometry.point_cloud_normals`) unless the file gives normals, and an
+estimated boundary (points whose neighbourhood lies to one side).
+
+Matches that land on the target's open boundary (a mesh's boundary edges, a cloud's estimated
+rim) are flagged ``on_boundary``: a template vertex beyond the edge of a scan would otherwise
+be pulled onto the edge (SPEC section 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points, as_points, as_triangles
+
+#: samples of the surface index of a mesh (at least one per triangle)
+DEFAULT_SAMPLES = 120_000
+#: nearest samples whose triangles are candidates of a query
+DEFAULT_CANDIDATES = 8
+#: neighbours used for point-cloud normals and boundary estimation
+CLOUD_NEIGHBOURS = 16
+#: a cloud point is on the boundary when its neighbours' centroid is this far off it in the
+#: tangent plane, relative to their mean distance (0 inside a uniform patch, ~0.64 on a straight edge)
+CLOUD_BOUNDARY_OFFSET = 0.4
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceMatches:
+    """The closest target point of every query point.
+
+    points       : (m, 3) float  closest points on the target
+    normals      : (m, 3) float  unit target normal there (interpolated vertex normals; a cloud's point normal)
+    face_normals : (m, 3) float  unit normal of the plane the match lies in (the triangle's; a cloud's point normal)
+    triangles    : (m,) int      target triangle of the match (-1 for a point cloud)
+    barycentric  : (m, 3) float  position in that triangle (zeros for a point cloud)
+    distances    : (m,) float    distance from the query point
+    on_boundary  : (m,) bool     the match lies on the target's open boundary
+    """
+
+    points: FloatArray
+    normals: FloatArray
+    face_normals: FloatArray
+    triangles: IntArray
+    barycentric: FloatArray
+    distances: FloatArray
+    on_boundary: BoolArray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _unit(vectors: FloatArray) -> FloatArray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return vectors / np.where(length > 0, length, 1.0)
+
+
+def _grid_barycentric(m: int) -> FloatArray:
+    """(m*m, 3) float: barycentric centroids of the m*m sub-triangles of a triangle split m times."""
+    i, j = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    up = i + j <= m - 1
+    down = i + j <= m - 2
+    u = np.concatenate([(i[up] + 1 / 3) / m, (i[down] + 2 / 3) / m])
+    v = np.concatenate([(j[up] + 1 / 3) / m, (j[down] + 2 / 3) / m])
+    return np.stack([1 - u - v, u, v], axis=1)
+
+
+def surface_samples(vertices, triangles, count: int = DEFAULT_SAMPLES) -> tuple[FloatArray, IntArray]:
+    """Deterministic area-uniform samples of a triangle mesh: ((s, 3) points, (s,) triangle ids).
+
+    Every triangle gets ``m * m`` samples with ``m = ceil(sqrt(area / (total_area / count)))``
+    (at least one; capped at 64), on a regular barycentric grid.
+    vertices  : (n, 3) float
+    triangles : (t, 3) int
+    """
+    v = as_points(vertices, "vertices")
+    f = as_triangles(triangles, len(v), "triangles")
+    corners = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    total = float(area.sum())
+    if total <= 0:
+        return corners.mean(axis=1), np.arange(len(f), dtype=np.int64)
+    splits = np.clip(np.ceil(np.sqrt(area / (total / max(count, 1)))), 1, 64).astype(np.int64)
+    points, ids = [], []
+    for m in np.unique(splits):
+        which = np.flatnonzero(splits == m)
+        bary = _grid_barycentric(int(m))
+        points.append(np.einsum("sk,tkd->tsd", bary, corners[which]).reshape(-1, 3))
+        ids.append(np.repeat(which, len(bary)))
+    return np.concatenate(points), np.concatenate(ids)
+
+
+def _edge_keys(a: IntArray, b: IntArray, n: int) -> IntArray:
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    return lo * np.int64(n) + hi
+
+
+class SurfaceIndex:
+    """Closest-point queries on one target surface, built once.
+
+    vertices  : (n, 3) float  target positions (never moved)
+    triangles : (t, 3) int    target triangles (a polygon mesh's fan triangulation), or None/empty
+                              for a point cloud
+    normals   : (n, 3) float  per-vertex normals to use (a cloud's file normals), or None to estimate
+    samples   : number of surface samples of a mesh (more: exact for queries farther from it)
+    candidates: nearest samples whose triangles are projected onto per query
+    """
+
+    def __init__(self, vertices, triangles=None, normals=None, *, samples: int = DEFAULT_SAMPLES,
+                 candidates: int = DEFAULT_CANDIDATES):
+        from scipy.spatial import cKDTree
+
+        self.vertices = as_finite_points(vertices, "target vertices")
+        if len(self.vertices) == 0:
+            raise ValueError("the target has no vertices")
+        f = np.zeros((0, 3), np.int64) if triangles is None else as_triangles(triangles, len(self.vertices))
+        self.triangles = f
+        self.candidates = int(candidates)
+        if normals is not None:
+            normals = _unit(as_points(normals, "normals"))
+            if len(normals) != len(self.vertices):
+                raise ValueError("normals must have one row per target vertex")
+        if self.is_points:
+            from faceapp.core.geometry import point_cloud_normals
+
+            self.vertex_normals = normals if normals is not None else point_cloud_normals(self.vertices, CLOUD_NEIGHBOURS)
+            self.face_normals = self.vertex_normals
+            self._tree = cKDTree(self.vertices)
+            self.boundary_vertex = self._cloud_boundary()
+            self.triangle_boundary_edge = np.zeros((0, 3), bool)
+        else:
+            from faceapp.core.geometry import triangle_normals, vertex_normals
+
+            self.face_normals = triangle_normals(self.vertices, f)
+            self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f)
+            self._mark_boundary()
+            points, self._sample_triangle = surface_samples(self.vertices, f, samples)
+            self._tree = cKDTree(points)
+
+    @classmethod
+    def from_mesh(cls, mesh, **options) -> "SurfaceIndex":
+        """The index of a :class:`faceapp.core.mesh.Mesh` (its triangulation, or its points)."""
+        normals = mesh.vertex_normals if mesh.is_points else None
+        triangles = None if mesh.is_points else mesh.triangles
+        return cls(mesh.vertices, triangles, normals, **options)
+
+    @property
+    def is_points(self) -> bool:
+        return len(self.triangles) == 0
+
+    @cached_property
+    def diagonal(self) -> float:
+        """Bounding-box diagonal of the target."""
+        return float(np.linalg.norm(self.vertices.max(axis=0) - self.vertices.min(axis=0)))
+
+    def flipped(self) -> "SurfaceIndex":
+        """The same index with every normal reversed (for a target whose faces wind inward)."""
+        other = object.__new__(SurfaceIndex)
+        other.__dict__.update(self.__dict__)
+        other.vertex_normals = -self.vertex_normals
+        other.face_normals = -self.face_normals
+        return other
+
+    # ------------------------------------------------------------------ boundary
+    def _mark_boundary(self) -> None:
+        f = self.triangles
+        n = len(self.vertices)
+        keys = np.concatenate([_edge_keys(f[:, 0], f[:, 1], n), _edge_keys(f[:, 1], f[:, 2], n),
+                               _edge_keys(f[:, 2], f[:, 0], n)])
+        unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        # edge k of triangle t joins corners k and k+1: it is a boundary edge when one triangle uses it
+        self.triangle_boundary_edge = (counts[inverse] == 1).reshape(3, -1).T.copy()
+        boundary = np.zeros(n, bool)
+        edge_corners = [(0, 1), (1, 2), (2, 0)]
+        for k, (a, b) in enumerate(edge_corners):
+            on = self.triangle_boundary_edge[:, k]
+            boundary[f[on, a]] = True
+            boundary[f[on, b]] = True
+        self.boundary_vertex = boundary
+
+    def _cloud_boundary(self) -> BoolArray:
+        p = self.vertices
+        k = min(CLOUD_NEIGHBOURS + 1, len(p))
+        if k < 4:
+            return np.zeros(len(p), bool)
+        distance, index = self._tree.query(p, k=k)
+        offset = p[index[:, 1:]].mean(axis=1) - p
+        normal = self.vertex_normals
+        offset -= np.einsum("ij,ij->i", offset, normal)[:, None] * normal
+        spread = distance[:, 1:].mean(axis=1)
+        return np.linalg.norm(offset, axis=1) > CLOUD_BOUNDARY_OFFSET * np.where(spread > 0, spread, np.inf)
+
+    # ------------------------------------------------------------------ queries
+    def closest(self, points, workers: int = 1) -> SurfaceMatches:
+        """The closest target point of every query point.
+
+        points  : (m, 3) float
+        workers : threads for the tree query (-1: all cores)
+        """
+        q = as_finite_points(points, "query points")
+        if self.is_points:
+            distance, index = self._tree.query(q, k=1, workers=workers)
+            index = np.asarray(index, dtype=np.int64)
+            return SurfaceMatches(
+                points=self.vertices[index], normals=self.vertex_normals[index],
+                face_normals=self.vertex_normals[index], triangles=np.full(len(q), -1, np.int64),
+                barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
+                on_boundary=self.boundary_vertex[index])
+        import trimesh
+
+        k = min(self.candidates, self._tree.n)
+        _, sample = self._tree.query(q, k=k, workers=workers)
+        sample = np.asarray(sample).reshape(len(q), k)
+        candidate = self._sample_triangle[sample]                       # (m, k)
+        corners = self.vertices[self.triangles[candidate.ravel()]]      # (m*k, 3, 3)
+        projected = trimesh.triangles.closest_point(corners, np.repeat(q, k, axis=0)).reshape(len(q), k, 3)
+        squared = np.einsum("mkd,mkd->mk", projected - q[:, None], projected - q[:, None])
+        best = np.argmin(squared, axis=1)
+        rows = np.arange(len(q))
+        triangle = candidate[rows, best]
+        closest = projected[rows, best]
+        tri_corners = self.vertices[self.triangles[triangle]]
+        bary = np.nan_to_num(trimesh.triangles.points_to_barycentric(tri_corners, closest))
+        bary = np.clip(bary, 0.0, 1.0)
+        bary /= np.where(bary.sum(axis=1, keepdims=True) > 0, bary.sum(axis=1, keepdims=True), 1.0)
+        normals = _unit(np.einsum("mk,mkd->md", bary, self.vertex_normals[self.triangles[triangle]]))
+        return SurfaceMatches(
+            points=closest, normals=normals, face_normals=self.face_normals[triangle], triangles=triangle,
+            barycentric=bary, distances=np.sqrt(squared[rows, best]),
+            on_boundary=self._on_boundary(triangle, bary))
+
+    def _on_boundary(self, triangle: IntArray, bary: FloatArray, tolerance: float = 1e-6) -> BoolArray:
+        """Whether barycentric positions lie on a boundary edge or boundary vertex of their triangle."""
+        zero = bary <= tolerance                                     # (m, 3): coordinate k vanishes
+        edges = self.triangle_boundary_edge[triangle]                # edge k joins corners k, k+1
+        # the point lies on edge k (corners k, k+1) when the opposite coordinate (k+2) vanishes
+        on_edge = (zero[:, [2, 0, 1]] & edges).any(axis=1)
+        corner_vertex = self.triangles[triangle]
+        on_vertex = ((bary >= 1 - tolerance) & self.boundary_vertex[corner_vertex]).any(axis=1)
+        return on_edge | on_vertex
+
+    def distances(self, points, workers: int = 1) -> FloatArray:
+        """(m,) float: distance of every query point to the target surface."""
+        return self.closest(points, workers).distances
+
+
+def compatible_matches(matches: SurfaceMatches, query_points, query_normals, max_distance: float,
+                       max_angle_degrees: float = 45.0, keep_boundary: bool = False) -> BoolArray:
+    """(m,) bool: matches kept by the distance, normal-compatibility and boundary filters.
+
+    query_points  : (m, 3) float  the points that were matched (template vertices)
+    query_normals : (m, 3) float  their unit normals
+    max_distance  : longest accepted match, in the target's units (a fraction of the face size)
+    """
+    qn = as_points(query_normals, "query normals")
+    if len(qn) != len(matches):
+        raise ValueError("query normals must have one row per match")
+    cos = np.einsum("ij,ij->i", qn, matches.normals)
+    keep = (matches.distances <= max_distance) & (cos >= np.cos(np.radians(max_angle_degrees)))
+    if not keep_boundary:
+        keep &= ~matches.on_boundary
+    return keep

@@ -1,0 +1,232 @@
+"""Global alignment of the template to a target: similarity (Umeyama), scaled ICP, global affine.
+
+SPEC section 1, rigid stage: a similarity transform (rotation, translation, uniform scale,
+never a reflection) from the landmark pairs in closed form, refined by scaled ICP (alternate
+closest points on the target surface and a similarity fit, landmarks kept in every fit), then
+one global affine fit on landmarks plus surface matches. The template is moved, the target
+never is. Everything is landmark-driven, so any units and facing direction work: orientation
+and scale come from the landmark pairs, thresholds are fractions of the face size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from faceapp.core.types import FloatArray, as_finite_points
+
+
+def _weights(weights, count: int, name: str = "weights") -> FloatArray:
+    if weights is None:
+        return np.ones(count)
+    w = np.ascontiguousarray(weights, dtype=np.float64).ravel()
+    if w.shape != (count,):
+        raise ValueError(f"{name} must have shape ({count},), got {w.shape}")
+    if not np.isfinite(w).all() or (w < 0).any():
+        raise ValueError(f"{name} must be finite and non-negative")
+    if w.sum() <= 0:
+        raise ValueError(f"{name} must not all be zero")
+    return w
+
+
+def _pairs(source, target, weights):
+    s = as_finite_points(source, "source")
+    t = as_finite_points(target, "target")
+    if s.shape != t.shape:
+        raise ValueError(f"source and target must have the same shape, got {s.shape} and {t.shape}")
+    return s, t, _weights(weights, len(s))
+
+
+@dataclass(frozen=True, eq=False)
+class Similarity:
+    """``x -> scale * rotation @ x + translation`` (a proper rotation: det = +1).
+
+    scale       : float > 0
+    rotation    : (3, 3) float
+    translation : (3,) float
+    """
+
+    scale: float = 1.0
+    rotation: FloatArray = field(default_factory=lambda: np.eye(3))
+    translation: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        rotation = np.array(self.rotation, dtype=np.float64).reshape(3, 3)
+        translation = np.array(self.translation, dtype=np.float64).reshape(3)
+        rotation.flags.writeable = False
+        translation.flags.writeable = False
+        object.__setattr__(self, "scale", float(self.scale))
+        object.__setattr__(self, "rotation", rotation)
+        object.__setattr__(self, "translation", translation)
+
+    @classmethod
+    def from_matrix(cls, matrix) -> "Similarity":
+        """The similarity of a (4, 4) homogeneous matrix (its linear part must be s * rotation)."""
+        m = np.asarray(matrix, dtype=np.float64).reshape(4, 4)
+        linear = m[:3, :3]
+        scale = float(np.cbrt(np.linalg.det(linear)))
+        if scale <= 0:
+            raise ValueError("matrix is a reflection or singular, not a similarity")
+        return cls(scale, linear / scale, m[:3, 3])
+
+    def apply(self, points) -> FloatArray:
+        """(m, 3) float: the transformed ``points`` (m, 3)."""
+        p = np.asarray(points, dtype=np.float64)
+        return self.scale * p @ self.rotation.T + self.translation
+
+    def apply_vectors(self, vectors) -> FloatArray:
+        """(m, 3) float: ``vectors`` rotated (no scale, no translation), e.g. unit normals."""
+        return np.asarray(vectors, dtype=np.float64) @ self.rotation.T
+
+    def inverse(self) -> "Similarity":
+        rt = self.rotation.T
+        return Similarity(1.0 / self.scale, rt, -(rt @ self.translation) / self.scale)
+
+    def compose(self, first: "Similarity") -> "Similarity":
+        """The similarity applying ``first`` and then ``self``."""
+        return Similarity(self.scale * first.scale, self.rotation @ first.rotation,
+                          self.scale * self.rotation @ first.translation + self.translation)
+
+    @property
+    def linear(self) -> FloatArray:
+        """(3, 3) float: ``scale * rotation``."""
+        return self.scale * self.rotation
+
+    @property
+    def matrix(self) -> FloatArray:
+        """(4, 4) float homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.linear
+        m[:3, 3] = self.translation
+        return m
+
+
+@dataclass(frozen=True, eq=False)
+class Affine:
+    """``x -> linear @ x + translation``.
+
+    linear      : (3, 3) float (det > 0 for every affine this module fits)
+    translation : (3,) float
+    """
+
+    linear: FloatArray = field(default_factory=lambda: np.eye(3))
+    translation: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        linear = np.array(self.linear, dtype=np.float64).reshape(3, 3)
+        translation = np.array(self.translation, dtype=np.float64).reshape(3)
+        linear.flags.writeable = False
+        translation.flags.writeable = False
+        object.__setattr__(self, "linear", linear)
+        object.__setattr__(self, "translation", translation)
+
+    @classmethod
+    def from_similarity(cls, similarity: Similarity) -> "Affine":
+        return cls(similarity.linear, similarity.translation)
+
+    def apply(self, points) -> FloatArray:
+        """(m, 3) float: the transformed ``points`` (m, 3)."""
+        return np.asarray(points, dtype=np.float64) @ self.linear.T + self.translation
+
+    def apply_normals(self, normals) -> FloatArray:
+        """(m, 3) float: unit normals transformed by the inverse transpose of ``linear``."""
+        n = np.asarray(normals, dtype=np.float64) @ np.linalg.inv(self.linear)
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        return n / np.where(length > 0, length, 1.0)
+
+    def inverse(self) -> "Affine":
+        inv = np.linalg.inv(self.linear)
+        return Affine(inv, -inv @ self.translation)
+
+    def compose(self, first: "Affine | Similarity") -> "Affine":
+        """The affine map applying ``first`` and then ``self``."""
+        return Affine(self.linear @ first.linear, self.linear @ first.translation + self.translation)
+
+    @property
+    def singular_values(self) -> FloatArray:
+        """(3,) float: the stretches of ``linear``, largest first."""
+        return np.linalg.svd(self.linear, compute_uv=False)
+
+    @property
+    def matrix(self) -> FloatArray:
+        """(4, 4) float homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.linear
+        m[:3, 3] = self.translation
+        return m
+
+
+def similarity_from_points(source, target, weights=None) -> Similarity:
+    """The similarity ``T`` minimising ``sum_i w_i |T(source_i) - target_i|^2`` (Umeyama 1991).
+
+    Closed form with uniform scale; the rotation is always proper (a mirrored input gives the
+    best rotation, never a reflection).
+
+    source  : (k, 3) float, k >= 3 and not all on one line
+    target  : (k, 3) float
+    weights : (k,) float >= 0, or None for all ones
+    """
+    s, t, w = _pairs(source, target, weights)
+    if len(s) < 3:
+        raise ValueError(f"a similarity needs at least 3 point pairs, got {len(s)}")
+    w = w / w.sum()
+    mu_s = w @ s
+    mu_t = w @ t
+    sc = s - mu_s
+    tc = t - mu_t
+    var_s = float(w @ np.einsum("ij,ij->i", sc, sc))
+    spread = np.linalg.svd(sc * np.sqrt(w)[:, None], compute_uv=False)
+    if var_s <= 0 or spread[1] <= 1e-9 * spread[0]:
+        raise ValueError("source points are coincident or collinear: the rotation is undefined")
+    covariance = (tc * w[:, None]).T @ sc
+    u, d, vt = np.linalg.svd(covariance)
+    sign = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2] = -1.0
+    rotation = (u * sign) @ vt
+    scale = float((d * sign).sum() / var_s)
+    if scale <= 0:
+        # only reachable for wildly inconsistent pairs; keep a valid similarity anyway
+        scale = float(np.sqrt(w @ np.einsum("ij,ij->i", tc, tc) / var_s))
+    translation = mu_t - scale * rotation @ mu_s
+    return Similarity(scale, rotation, translation)
+
+
+def affine_from_points(source, target, weights=None, prior: Similarity | Affine | None = None,
+                       regularization: float = 0.0, max_stretch: float = 2.0) -> Affine:
+    """The affine map minimising ``sum_i w_i |A source_i + b - target_i|^2 + R(A)``.
+
+    ``R(A) = regularization * W * var * |A - A_0|_F^2`` pulls the linear part toward the prior's
+    (``W`` total weight, ``var`` the weighted source variance per axis, so ``regularization`` is
+    unitless); the result's stretches are kept within ``[1/max_stretch, max_stretch]`` times the
+    prior's scale, and a fit that would reflect or collapse returns the prior. Without a prior
+    the regulariser pulls toward the best similarity of the same pairs.
+
+    source  : (k, 3) float, k >= 4 points spanning 3-D unless regularised
+    target  : (k, 3) float
+    weights : (k,) float >= 0, or None
+    """
+    s, t, w = _pairs(source, target, weights)
+    if prior is None:
+        prior = similarity_from_points(s, t, w)
+    prior_affine = prior if isinstance(prior, Affine) else Affine.from_similarity(prior)
+    w = w / w.sum()
+    mu_s = w @ s
+    mu_t = w @ t
+    sc = s - mu_s
+    tc = t - mu_t
+    ss = (sc * w[:, None]).T @ sc                      # (3, 3) sum w s s^T
+    ts = (tc * w[:, None]).T @ sc                      # (3, 3) sum w t s^T
+    lam = regularization * np.trace(ss) / 3.0
+    system = ss + lam * np.eye(3)
+    if np.linalg.cond(system) > 1e12:
+        return prior_affine
+    linear = np.linalg.solve(system.T, (ts + lam * prior_affine.linear).T).T
+    if np.linalg.det(linear) <= 0:
+        return prior_affine
+    u, sigma, vt = np.linalg.svd(linear)
+    prior_scale = float(np.cbrt(np.linalg.det(prior_affine.linear)))
+    sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
+    linear = (u * sigma) @ vt
+    return Affine(linear, mu_t - linear @ mu_s)
