@@ -1,0 +1,391 @@
+"""The main window: step list, step controls, viewport, timeline, menus and status bar.
+
+Layout (after Wrap's and Faceit's workflows, see STYLE.md): the job's steps in a list on the
+left, the current step's controls in a dock on the right, the 3D viewport (a
+``pyvistaqt.QtInteractor``) in the middle, the timeline along the bottom, a status bar with
+what is loaded or running. Steps that have no working controls yet are listed disabled with
+a tooltip saying so; each later part enables its step by adding its panel.
+
+The window holds no pipeline logic: opening a file goes through
+:func:`faceapp.pipeline.target.load_target`, the same code the CLI uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import faceapp.gui  # noqa: F401  (sets QT_API=pyside6 before qtpy/pyvistaqt are imported)
+from PySide6.QtCore import QSettings, Qt, QTimer
+from PySide6.QtGui import QAction, QIcon, QKeySequence
+from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QFormLayout, QLabel,
+                               QListWidget, QListWidgetItem, QMainWindow, QMessageBox,
+                               QPushButton, QStackedWidget, QVBoxLayout, QWidget)
+from pyvistaqt import QtInteractor
+
+import faceapp
+from faceapp.core.mesh import Mesh
+from faceapp.errors import FaceappError
+from faceapp.gui.viewport import (BACKGROUND_BOTTOM, BACKGROUND_TOP, SKIN_COLOR, TEMPLATE_COLOR,
+                                  add_mesh_actor, frame_camera)
+
+MESH_FILE_FILTER = ("Meshes and point clouds (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp);;"
+                    "All files (*)")
+MAX_RECENT_FILES = 8
+
+
+@dataclass(frozen=True)
+class Step:
+    """One entry of the step list: ``key``, label, and why it is unavailable (None: available)."""
+
+    key: str
+    label: str
+    unavailable: str | None = None
+
+
+STEPS = (
+    Step("target", "1  Target"),
+    Step("landmarks", "2  Landmarks", "Not available yet: landmark placement comes with a later version."),
+    Step("fit", "3  Fit", "Not available yet: fitting the template to the target comes with a later version."),
+    Step("expressions", "4  Expressions", "Not available yet: expression transfer comes with a later version."),
+    Step("animate", "5  Animate", "Not available yet: the AU timeline comes with a later version."),
+    Step("export", "6  Export", "Not available yet: exports come with a later version."),
+)
+
+
+def icon_path() -> Path | None:
+    """The application icon (packaging/icons/faceapp.png beside the package), if present."""
+    for candidate in (faceapp.resources_dir() / "icons" / "faceapp.png",
+                      Path(faceapp.__file__).resolve().parent.parent / "packaging" / "icons" / "faceapp.png"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+@lru_cache(maxsize=1)
+def template_face() -> Mesh | None:
+    """The template face to show: the dense template level, else the ICT narrow face region.
+
+    Returns None when neither the template resources nor the shared ICT data are available.
+    """
+    try:
+        from faceapp.io.template import load_template
+
+        level = load_template().dense
+        return Mesh.from_triangles(level.neutral, level.triangles)
+    except (ImportError, FaceappError):
+        pass
+    # Stand-in until the template resources exist: ICT vertices 0..6705, faces 0..6559.
+    path = faceapp.shared_data_dir() / "ict-facekit" / "FaceXModel" / "generic_neutral_mesh.obj"
+    try:
+        from faceapp.io.obj import parse_obj
+
+        mesh, _ = parse_obj(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    n_vertices, n_faces = 6706, 6560
+    end = mesh.face_offsets[n_faces]
+    return Mesh(vertices=mesh.vertices[:n_vertices], face_vertices=mesh.face_vertices[:end],
+                face_offsets=mesh.face_offsets[:n_faces + 1])
+
+
+class MainWindow(QMainWindow):
+    """faceapp's main window (see the module docstring for the layout)."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.setWindowTitle("faceapp")
+        self.setObjectName("faceapp-main-window")
+        self.setAcceptDrops(True)
+        path = icon_path()
+        if path is not None:
+            self.setWindowIcon(QIcon(str(path)))
+        self.target = None  # faceapp.pipeline.target.Target once a file is open
+        self.template = template_face()
+
+        self.viewport = QtInteractor(self)
+        self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
+        self.setCentralWidget(self.viewport)
+
+        self._build_actions()
+        self._build_menus()
+        self._build_steps()
+        self._build_timeline()
+        self._build_status_bar()
+        self._restore_settings()
+        self.show_template_face()
+
+    # ------------------------------------------------------------------ construction
+    def _build_actions(self) -> None:
+        self.open_action = QAction("&Open...", self, shortcut=QKeySequence.StandardKey.Open,
+                                   statusTip="Open a target mesh or point cloud")
+        self.open_action.triggered.connect(self.choose_file)
+        self.quit_action = QAction("&Quit", self, shortcut=QKeySequence.StandardKey.Quit)
+        self.quit_action.triggered.connect(self.close)
+        self.reset_camera_action = QAction("&Reset camera", self, shortcut=QKeySequence("F"),
+                                           statusTip="Frame the shown mesh, seen from the front")
+        self.reset_camera_action.triggered.connect(self.reset_camera)
+        self.show_template_action = QAction("Show &template", self, checkable=True,
+                                            shortcut=QKeySequence("Ctrl+T"),
+                                            statusTip="Show the template face instead of the target")
+        self.show_template_action.setEnabled(False)
+        self.show_template_action.toggled.connect(self._on_show_template)
+        self.about_action = QAction("&About faceapp", self)
+        self.about_action.triggered.connect(self.show_about)
+
+    def _build_menus(self) -> None:
+        menu_bar = self.menuBar()
+        file_menu = menu_bar.addMenu("&File")
+        file_menu.addAction(self.open_action)
+        self.recent_menu = file_menu.addMenu("Open &recent")
+        file_menu.addSeparator()
+        file_menu.addAction(self.quit_action)
+        self.view_menu = menu_bar.addMenu("&View")
+        self.view_menu.addAction(self.reset_camera_action)
+        self.view_menu.addAction(self.show_template_action)
+        self.view_menu.addSeparator()
+        help_menu = menu_bar.addMenu("&Help")
+        help_menu.addAction(self.about_action)
+
+    def _build_steps(self) -> None:
+        self.step_list = QListWidget()
+        self.step_list.setObjectName("step-list")
+        for step in STEPS:
+            item = QListWidgetItem(step.label)
+            item.setData(Qt.ItemDataRole.UserRole, step.key)
+            if step.unavailable:
+                item.setFlags(item.flags() & ~Qt.ItemFlag.ItemIsEnabled)
+                item.setToolTip(step.unavailable)
+            self.step_list.addItem(item)
+        steps_dock = QDockWidget("Steps", self)
+        steps_dock.setObjectName("steps-dock")
+        steps_dock.setWidget(self.step_list)
+        steps_dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable)
+        self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, steps_dock)
+
+        self.step_panels = QStackedWidget()
+        self.panels = {"target": self._build_target_panel()}
+        for key, panel in self.panels.items():
+            self.step_panels.addWidget(panel)
+        self.step_dock = QDockWidget("Target", self)
+        self.step_dock.setObjectName("step-dock")
+        self.step_dock.setWidget(self.step_panels)
+        self.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, self.step_dock)
+        self.step_list.currentItemChanged.connect(self._on_step_changed)
+        self.step_list.setCurrentRow(0)
+        for dock in (steps_dock, self.step_dock):
+            self.view_menu.addAction(dock.toggleViewAction())
+        self.resizeDocks([steps_dock, self.step_dock], [180, 260], Qt.Orientation.Horizontal)
+
+    def _build_target_panel(self) -> QWidget:
+        panel = QWidget()
+        layout = QVBoxLayout(panel)
+        open_button = QPushButton("Open target...")
+        open_button.clicked.connect(self.choose_file)
+        layout.addWidget(open_button)
+        self.target_labels = {}
+        form = QFormLayout()
+        for key, label in (("file", "File"), ("kind", "Kind"), ("vertices", "Vertices"),
+                           ("faces", "Faces"), ("parts", "Parts"), ("holes", "Holes"),
+                           ("size", "Size")):
+            value = QLabel("-")
+            value.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+            self.target_labels[key] = value
+            form.addRow(label, value)
+        layout.addLayout(form)
+        hint = QLabel("Open a face scan, sculpt or point cloud (OBJ, PLY, STL, OFF, glTF, VTK): "
+                      "File > Open, or drop a file on the window.")
+        hint.setWordWrap(True)
+        hint.setObjectName("target-hint")
+        layout.addWidget(hint)
+        layout.addStretch(1)
+        return panel
+
+    def _build_timeline(self) -> None:
+        label = QLabel("Timeline: not available yet (it comes with expression transfer).")
+        label.setEnabled(False)
+        label.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        self.timeline_dock = QDockWidget("Timeline", self)
+        self.timeline_dock.setObjectName("timeline-dock")
+        self.timeline_dock.setWidget(label)
+        self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, self.timeline_dock)
+        self.view_menu.addAction(self.timeline_dock.toggleViewAction())
+
+    def _build_status_bar(self) -> None:
+        self.mesh_label = QLabel()
+        self.statusBar().addPermanentWidget(self.mesh_label)
+        self.statusBar().showMessage("Ready", 3000)
+
+    # ------------------------------------------------------------------ settings
+    def _settings(self) -> QSettings:
+        return QSettings("faceapp", "faceapp")
+
+    def _restore_settings(self) -> None:
+        settings = self._settings()
+        geometry = settings.value("window/geometry")
+        if geometry is None or not self.restoreGeometry(geometry):
+            self.resize(1280, 800)
+        state = settings.value("window/state")
+        if state is not None:
+            self.restoreState(state)
+        self._update_recent_menu()
+
+    def recent_files(self) -> list[str]:
+        """Recently opened files, newest first (kept in QSettings)."""
+        value = self._settings().value("recent/files", [])
+        if isinstance(value, str):
+            value = [value]
+        return [str(v) for v in value or []]
+
+    def _remember_recent(self, path: Path) -> None:
+        entry = str(path.resolve())
+        files = [entry] + [f for f in self.recent_files() if f != entry]
+        self._settings().setValue("recent/files", files[:MAX_RECENT_FILES])
+        self._update_recent_menu()
+
+    def _update_recent_menu(self) -> None:
+        self.recent_menu.clear()
+        files = self.recent_files()
+        for file in files:
+            action = self.recent_menu.addAction(Path(file).name)
+            action.setToolTip(file)
+            action.setStatusTip(file)
+            action.triggered.connect(lambda _checked=False, f=file: self.open_file(f))
+        self.recent_menu.setEnabled(bool(files))
+
+    # ------------------------------------------------------------------ viewport
+    def show_template_face(self) -> None:
+        """Show the template face alone (the start screen, and View > Show template)."""
+        self.viewport.remove_actor("target", render=False)
+        if self.template is None:
+            self.viewport.add_text("Template face not found: File > Open a target", name="hint",
+                                   position="upper_left", font_size=12, color="white")
+            self.mesh_label.setText("")
+        else:
+            add_mesh_actor(self.viewport, self.template, "template", color=TEMPLATE_COLOR)
+            self.mesh_label.setText(f"template: {self.template.n_vertices:,} vertices")
+        self.reset_camera()
+
+    def show_target(self) -> None:
+        """Show the loaded target alone."""
+        self.viewport.remove_actor("template", render=False)
+        self.viewport.remove_actor("hint", render=False)
+        _, self.target_polydata = add_mesh_actor(self.viewport, self.target.mesh, "target",
+                                                 color=SKIN_COLOR)
+        mesh = self.target.mesh
+        self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, "
+                                f"{mesh.n_faces:,} faces")
+        self.reset_camera()
+
+    def shown_mesh(self) -> Mesh | None:
+        """The mesh in the viewport now (the target, or the template when it is shown)."""
+        if self.target is not None and not self.show_template_action.isChecked():
+            return self.target.mesh
+        return self.template
+
+    def reset_camera(self) -> None:
+        """Frame the shown mesh from the front (View > Reset camera, key F)."""
+        mesh = self.shown_mesh()
+        if mesh is not None and mesh.n_vertices:
+            frame_camera(self.viewport, mesh.bounds)
+        self.viewport.render()
+
+    def _on_show_template(self, checked: bool) -> None:
+        if checked or self.target is None:
+            self.show_template_face()
+        else:
+            self.show_target()
+
+    # ------------------------------------------------------------------ opening files
+    def choose_file(self) -> None:
+        """File > Open: ask for a file, then open it."""
+        start = self.recent_files()[0] if self.recent_files() else str(Path.home())
+        path, _ = QFileDialog.getOpenFileName(self, "Open target", str(Path(start).parent), MESH_FILE_FILTER)
+        if path:
+            self.open_file(path)
+
+    def open_file(self, path) -> bool:
+        """Load ``path`` as the target and show it; on bad input show why and keep the window.
+
+        Returns True when the file was opened.
+        """
+        from faceapp.pipeline.target import load_target, target_summary
+
+        path = Path(path)
+        self.statusBar().showMessage(f"Opening {path.name}...")
+        QApplication.setOverrideCursor(Qt.CursorShape.WaitCursor)
+        try:
+            target = load_target(path)
+        except FaceappError as error:
+            message = " ".join(str(error).split())
+        except (OSError, MemoryError, ValueError) as error:
+            message = f"{path}: {' '.join(str(error).split()) or type(error).__name__}"
+        else:
+            message = None
+        finally:
+            QApplication.restoreOverrideCursor()
+        if message is not None:
+            self.statusBar().showMessage(f"Could not open {path.name}", 5000)
+            self.show_error("Cannot open file", message)
+            return False
+        self.target = target
+        summary = target_summary(target)
+        self._show_summary(summary)
+        self.show_template_action.setEnabled(True)
+        self.show_template_action.setChecked(False)
+        self.show_target()
+        self._remember_recent(path)
+        self.setWindowTitle(f"{path.name} - faceapp")
+        note = f" ({len(target.warnings)} warnings)" if target.warnings else ""
+        self.statusBar().showMessage(f"Opened {path.name}{note}", 5000)
+        return True
+
+    def _show_summary(self, summary: dict) -> None:
+        size = [hi - lo for lo, hi in zip(summary["bounds"]["min"], summary["bounds"]["max"])]
+        values = {"file": summary["file"], "kind": summary["kind"],
+                  "vertices": f"{summary['vertices']:,}", "faces": f"{summary['faces']:,}",
+                  "parts": str(summary["parts"]), "holes": str(summary["holes"]),
+                  "size": " x ".join(f"{s:.4g}" for s in size)}
+        for key, value in values.items():
+            self.target_labels[key].setText(value)
+
+    def show_error(self, title: str, message: str) -> None:
+        """Show a one-line error; the window stays up."""
+        QMessageBox.critical(self, title, message)
+
+    def show_about(self) -> None:
+        QMessageBox.about(
+            self, "About faceapp",
+            f"<b>faceapp {faceapp.__version__}</b><br>"
+            "Maps FACS Action Unit expressions from the ICT-FaceKit source face onto any 3D face, "
+            "animates them and exports the animation.<br><br>"
+            "Source face and expressions: ICT-FaceKit, USC Institute for Creative Technologies "
+            "(MIT licence).<br>Demo target: Demosthenes by ryanfb (CC BY 4.0).")
+
+    # ------------------------------------------------------------------ events
+    def _on_step_changed(self, current, _previous) -> None:
+        if current is None:
+            return
+        key = current.data(Qt.ItemDataRole.UserRole)
+        panel = self.panels.get(key)
+        if panel is not None:
+            self.step_panels.setCurrentWidget(panel)
+            self.step_dock.setWindowTitle(current.text().split(maxsplit=1)[-1])
+
+    def dragEnterEvent(self, event) -> None:
+        if event.mimeData().hasUrls() and any(url.isLocalFile() for url in event.mimeData().urls()):
+            event.acceptProposedAction()
+
+    def dropEvent(self, event) -> None:
+        files = [url.toLocalFile() for url in event.mimeData().urls() if url.isLocalFile()]
+        if files:
+            event.acceptProposedAction()
+            QTimer.singleShot(0, lambda: self.open_file(files[0]))
+
+    def closeEvent(self, event) -> None:
+        settings = self._settings()
+        settings.setValue("window/geometry", self.saveGeometry())
+        settings.setValue("window/state", self.saveState())
+        self.viewport.close()
+        super().closeEvent(event)

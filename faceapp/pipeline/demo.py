@@ -1,0 +1,81 @@
+"""The headless demo: every pipeline stage that exists, run on the bundled demo target.
+
+``run_demo`` runs :data:`DEMO_STAGES` in order on one :class:`DemoRun`; each stage reads what
+earlier stages left in ``run.results``, writes its files into ``run.out_dir`` and adds its
+section to ``run.report``. The report is written last, atomically, as ``report.json``.
+Later parts append their stage (registration, transfer, exports) to :data:`DEMO_STAGES`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import faceapp
+
+REPORT_NAME = "report.json"
+REPORT_FORMAT = "faceapp-demo-report"
+REPORT_VERSION = 1
+
+
+def demo_target_path() -> Path:
+    """The bundled demo target (Demosthenes, CC BY 4.0; see resources/demo/README.md)."""
+    return faceapp.resources_dir() / "demo" / "demosthenes.obj"
+
+
+@dataclass(eq=False)
+class DemoRun:
+    """One demo run: where it writes, what it runs on, what stages produced so far."""
+
+    out_dir: Path
+    target_path: Path
+    report: dict = field(default_factory=dict)
+    results: dict = field(default_factory=dict)
+
+    @property
+    def report_path(self) -> Path:
+        return self.out_dir / REPORT_NAME
+
+
+def target_stage(run: DemoRun) -> None:
+    """Load the target and describe it (``results["target"]``, ``report["target"]``)."""
+    from faceapp.pipeline.target import load_target, target_summary
+
+    target = load_target(run.target_path)
+    run.results["target"] = target
+    run.report["target"] = target_summary(target)
+
+
+DemoStage = Callable[[DemoRun], None]
+
+# (name, stage) in run order; later parts append theirs.
+DEMO_STAGES: list[tuple[str, DemoStage]] = [
+    ("target", target_stage),
+]
+
+
+def run_demo(out_dir, target_path=None, progress: Callable[[str], None] | None = None) -> DemoRun:
+    """Run every demo stage on ``target_path`` (default: the bundled target) into ``out_dir``.
+
+    Returns the finished run; ``run.report_path`` is the written ``report.json``. A stage's
+    :class:`faceapp.errors.FaceappError` propagates (nothing is reported as done that failed).
+    """
+    from faceapp.io.atomic import atomic_write_text
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = DemoRun(out_dir=out_dir, target_path=Path(target_path or demo_target_path()))
+    run.report.update({"format": REPORT_FORMAT, "version": REPORT_VERSION,
+                       "faceapp": faceapp.__version__, "target_file": str(run.target_path),
+                       "stages": []})
+    for name, stage in DEMO_STAGES:
+        if progress is not None:
+            progress(f"demo: {name}")
+        start = time.perf_counter()
+        stage(run)
+        run.report["stages"].append({"name": name, "seconds": round(time.perf_counter() - start, 3)})
+    atomic_write_text(run.report_path, json.dumps(run.report, indent=2) + "\n")
+    return run
