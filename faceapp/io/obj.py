@@ -7,13 +7,17 @@ expression shape of a face model is defined by; this reader never does.
 
 Supported: ``v`` (optionally followed by r g b colours), ``vt``, ``vn``, ``f`` with
 ``v``, ``v/vt``, ``v//vn`` and ``v/vt/vn`` corners and negative (relative) indices, ``p``
-point elements, ``g``/``o``, ``usemtl``, ``mtllib``. Lines, curves and other statements are
-ignored. Faces with fewer than three distinct vertices are dropped and counted.
+point elements, ``g``/``o``, ``usemtl``, ``mtllib`` (its first ``map_Kd`` becomes the
+texture path), ``\\`` line continuations. Lines, curves and other known statements are
+ignored; unknown statements are ignored and counted in a warning. Faces with fewer than
+three distinct vertices are dropped and counted.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from pathlib import Path
 
 from faceapp.core.mesh import Mesh
 
@@ -28,6 +32,10 @@ class ObjParseError(ValueError):
     def __init__(self, line: int, reason: str):
         self.line = line
         super().__init__(f"line {line}: {reason}")
+
+
+class ObjIndexError(ObjParseError):
+    """A face or point refers to a vertex, texture coordinate or normal that does not exist."""
 
 
 def _parse_floats(tokens: list[str], line_number: int, minimum: int, maximum: int) -> list[float]:
@@ -50,9 +58,9 @@ def _resolve(index_text: str, count: int, line_number: int, what: str) -> int:
     elif index < 0:
         resolved = count + index
     else:
-        raise ObjParseError(line_number, f"{what} index 0 (OBJ indices start at 1)")
+        raise ObjIndexError(line_number, f"{what} index 0 (OBJ indices start at 1)")
     if not 0 <= resolved < count:
-        raise ObjParseError(line_number, f"{what} index {index} out of range (only {count} defined so far)")
+        raise ObjIndexError(line_number, f"{what} index {index} out of range (only {count} defined so far)")
     return resolved
 
 
@@ -78,9 +86,10 @@ def parse_obj(text: str) -> tuple[Mesh, list[str]]:
     material_library = None
     point_elements: list[int] = []
     dropped = 0
+    unknown: dict[str, int] = {}
     has_vt = has_vn = False
 
-    for line_number, raw in enumerate(text.splitlines(), start=1):
+    for line_number, raw in _logical_lines(text):
         hash_at = raw.find("#")
         line = raw[:hash_at] if hash_at >= 0 else raw
         tokens = line.split()
@@ -134,9 +143,12 @@ def parse_obj(text: str) -> tuple[Mesh, list[str]]:
         elif head in OBJ_IGNORED:
             continue
         else:
-            raise ObjParseError(line_number, f"unknown statement {head[:20]!r}")
+            unknown[head[:20]] = unknown.get(head[:20], 0) + 1
 
     warnings = []
+    if unknown:
+        listed = ", ".join(f"{name!r} x{count}" for name, count in list(unknown.items())[:5])
+        warnings.append(f"ignored {sum(unknown.values())} unknown statement(s): {listed}")
     if dropped:
         warnings.append(f"dropped {dropped} degenerate face(s) with fewer than 3 distinct vertices")
     vertices = np.array(positions, dtype=np.float64).reshape(-1, 3)
@@ -169,11 +181,73 @@ def parse_obj(text: str) -> tuple[Mesh, list[str]]:
     return mesh, warnings
 
 
+def _logical_lines(text: str):
+    """(line number, text) of every statement, joining lines that end with a backslash."""
+    pending = None
+    start = 0
+    for number, line in enumerate(text.splitlines(), start=1):
+        if pending is not None:
+            line = pending + " " + line
+        else:
+            start = number
+        if line.endswith("\\"):
+            pending = line[:-1]
+            continue
+        pending = None
+        yield start, line
+    if pending is not None:
+        yield start, pending
+
+
 def _format_rows(prefix: str, rows: np.ndarray) -> str:
+    """One line per row; ``repr`` of each float is the shortest text that reads back exactly."""
     if len(rows) == 0:
         return ""
-    fmt = prefix + " " + " ".join(["%.9g"] * rows.shape[1])
-    return "\n".join(fmt % tuple(r) for r in rows.tolist()) + "\n"
+    return "\n".join(prefix + " " + " ".join(map(repr, r)) for r in rows.tolist()) + "\n"
+
+
+_MAP_OPTION_ARGS = {"-s": 3, "-o": 3, "-t": 3, "-mm": 2}
+
+
+def material_texture(mtl_text: str, material_names=()) -> str | None:
+    """The ``map_Kd`` image of the first of ``material_names`` that has one (else the first in the file)."""
+    current = None
+    maps: dict[str | None, str] = {}
+    for raw in mtl_text.splitlines():
+        tokens = raw.split("#", 1)[0].split()
+        if not tokens:
+            continue
+        if tokens[0] == "newmtl":
+            current = " ".join(tokens[1:])
+        elif tokens[0] == "map_Kd" and len(tokens) > 1 and current not in maps:
+            # options such as "-s 1 1 1" may precede the file name, which is the last token(s)
+            words = tokens[1:]
+            while words and words[0].startswith("-") and len(words) > 1:
+                words = words[1 + _MAP_OPTION_ARGS.get(words[0], 1):]
+            if words:
+                maps[current] = " ".join(words)
+    for name in material_names:
+        if name in maps:
+            return maps[name]
+    return next(iter(maps.values()), None)
+
+
+def resolve_texture(mesh: Mesh, folder: Path) -> tuple[str | None, list[str]]:
+    """Texture image path of an OBJ's material library in ``folder`` and warnings about missing files."""
+    if not mesh.material_library:
+        return None, []
+    library = folder / mesh.material_library
+    try:
+        text = library.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return None, [f"material library {mesh.material_library!r} not found beside the file"]
+    image = material_texture(text, mesh.material_names)
+    if image is None:
+        return None, []
+    image_path = folder / image.replace("\\", "/")
+    if not image_path.is_file():
+        return str(image_path), [f"texture image {image!r} not found"]
+    return str(image_path), []
 
 
 def format_obj(mesh: Mesh, header: str | None = None) -> str:
@@ -224,3 +298,36 @@ def format_obj(mesh: Mesh, header: str | None = None) -> str:
                 lines.append(f"usemtl {mesh.material_names[last_material]}")
         lines.append("f " + " ".join(corner_text[offsets[i]:offsets[i + 1]]))
     return text + "\n".join(lines) + "\n"
+
+
+def read_obj(data: bytes, path) -> tuple[Mesh, list[str]]:
+    """Read OBJ file content (``path`` names it in errors and locates the material library)."""
+    from dataclasses import replace
+
+    from faceapp.errors import EmptyMeshError, FaceIndexError, MeshFormatError
+    from faceapp.io.validation import check_finite, decode_text
+
+    text, warnings = decode_text(path, data, "OBJ")
+    try:
+        mesh, parse_warnings = parse_obj(text)
+    except ObjIndexError as error:
+        raise FaceIndexError(path, str(error)) from None
+    except ObjParseError as error:
+        raise MeshFormatError(path, str(error)) from None
+    except ValueError as error:  # attribute arrays the Mesh refuses
+        raise MeshFormatError(path, str(error)) from None
+    if mesh.n_vertices == 0:
+        raise EmptyMeshError(path, "no vertices ('v' lines)")
+    check_finite(path, mesh.vertices)
+    texture, texture_warnings = resolve_texture(mesh, Path(path).parent)
+    if texture:
+        mesh = replace(mesh, texture_path=texture)
+    return mesh, warnings + parse_warnings + texture_warnings
+
+
+def write_obj(mesh: Mesh, path, fmt: str = "obj", header: str | None = None, **options) -> list[str]:
+    """Write ``mesh`` as OBJ text to ``path`` (not atomic by itself: use ``save_mesh``)."""
+    if options:
+        raise TypeError(f"unknown OBJ option(s): {', '.join(options)}")
+    Path(path).write_text(format_obj(mesh, header=header), encoding="utf-8")
+    return []
