@@ -23,9 +23,10 @@ def load_target(path) -> Target:
     try:
         from faceapp.io.meshes import load_mesh
     except ImportError:  # until faceapp.io.meshes lands: OBJ only
-        load_mesh = _load_obj
-    mesh, warnings = load_mesh(path)
-    return Target(path=path, mesh=mesh, warnings=tuple(warnings))
+        mesh, warnings = _load_obj(path)
+        return Target(path=path, mesh=mesh, warnings=tuple(warnings))
+    loaded = load_mesh(path)
+    return Target(path=path, mesh=loaded.mesh, warnings=tuple(loaded.warnings))
 
 
 def _load_obj(path: Path):

@@ -1,0 +1,105 @@
+"""The ``faceapp`` command: fast help, exit codes, the gui and demo sub-commands."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+HEAVY_MODULES = ("numpy", "scipy", "trimesh", "PySide6", "shiboken6", "qtpy", "pyvista",
+                 "pyvistaqt", "superqt", "vtk", "vtkmodules", "imageio", "pygltflib")
+
+
+def faceapp(*args, env=None, timeout=120):
+    """Run ``python -m faceapp ARGS`` in a fresh process."""
+    return subprocess.run([sys.executable, "-m", "faceapp", *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def test_help_imports_nothing_heavy():
+    code = (
+        "import json, sys, time\n"
+        "start = time.perf_counter()\n"
+        "from faceapp.cli.main import main\n"
+        "try:\n"
+        "    main(['--help'])\n"
+        "except SystemExit as exit:\n"
+        "    code = exit.code\n"
+        f"heavy = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY_MODULES!r}))\n"
+        "print(json.dumps([code, heavy, time.perf_counter() - start]), file=sys.stderr)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    code, heavy, seconds = json.loads(result.stderr.strip().splitlines()[-1])
+    assert code == 0
+    assert heavy == [], f"`faceapp --help` imports {heavy}"
+    assert "usage: faceapp" in result.stdout
+    for command in ("gui", "demo"):
+        assert command in result.stdout
+    print(f"faceapp --help: {seconds * 1000:.0f} ms in-process")
+
+
+def test_exit_codes(tmp_path):
+    assert faceapp("--version").returncode == 0
+    assert faceapp("--help").returncode == 0
+    assert faceapp().returncode == 2                      # no command: usage
+    assert faceapp("--no-such-option").returncode == 2
+    assert faceapp("no-such-command").returncode == 2
+    assert faceapp("demo", "--out").returncode == 2       # option without its value
+    missing = faceapp("gui", str(tmp_path / "missing.obj"))
+    assert missing.returncode == 1
+    lines = missing.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("faceapp: error:") and "missing.obj" in lines[0]
+
+
+def test_gui_without_a_display_fails_with_a_reason():
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
+    result = faceapp("gui", env=env)
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no display" in lines[0] and "--headless" in lines[0]
+
+
+def test_headless_demo_writes_its_report(tmp_path):
+    out = tmp_path / "demo out"
+    result = faceapp("demo", "--headless", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    report_path = out / "report.json"
+    assert result.stdout.strip() == str(report_path)
+    report = json.loads(report_path.read_text())
+    assert report["format"] == "faceapp-demo-report" and report["version"] == 1
+    assert report["stages"][0]["name"] == "target"
+    target = report["target"]
+    assert (target["file"], target["kind"], target["vertices"], target["faces"]) == \
+        ("demosthenes.obj", "triangles", 8394, 16719)
+    assert target["parts"] == 1 and target["holes"] == 1  # the open base of the bust
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_demo_without_a_display_runs_headless(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
+    result = faceapp("demo", "--out", str(tmp_path), env=env)
+    assert result.returncode == 0, result.stderr
+    assert "headless" in result.stderr
+    assert (tmp_path / "report.json").is_file()
+
+
+def test_demo_on_a_bad_target_fails_and_writes_no_report(tmp_path, make_file):
+    from faceapp.errors import MeshLoadError
+    from faceapp.pipeline.demo import run_demo
+
+    bad = make_file("bad.obj", "v 0 0 0\nf 1 2 3\n")
+    with pytest.raises(MeshLoadError):
+        run_demo(tmp_path / "out", target_path=bad)
+    assert not (tmp_path / "out" / "report.json").exists()
+
+
+def test_demo_target_is_bundled_with_its_attribution():
+    from faceapp.pipeline.demo import demo_target_path
+
+    path = demo_target_path()
+    assert path.is_file()
+    readme = (path.parent / "README.md").read_text(encoding="utf-8")
+    assert "CC BY 4.0" in readme and "ryanfb" in readme

@@ -1,0 +1,217 @@
+"""The main window under Xvfb (pytest-xvfb), driven through its real code paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PySide6.QtCore import QMimeData, QPointF, Qt, QTimer, QUrl
+from PySide6.QtGui import QDragEnterEvent, QDropEvent, QImage
+from PySide6.QtWidgets import QApplication, QMessageBox
+
+from faceapp.gui import main_window as main_window_module
+from faceapp.gui.main_window import STEPS, MainWindow
+
+pytestmark = pytest.mark.gui
+
+
+@pytest.fixture
+def window(qtbot):
+    win = MainWindow()
+    qtbot.addWidget(win)
+    win.show()
+    qtbot.waitExposed(win)
+    yield win
+    win.close()
+
+
+def viewport_image(win) -> np.ndarray:
+    """(h, w, 3) uint8: what the viewport shows now."""
+    win.viewport.render()
+    return np.asarray(win.viewport.screenshot(return_img=True))[..., :3]
+
+
+def window_image(win) -> np.ndarray:
+    """(h, w, 3) uint8: the whole window grabbed by Qt (menus, docks and the viewport)."""
+    image = win.grab().toImage().convertToFormat(QImage.Format.Format_RGB888)
+    rows = np.frombuffer(image.constBits(), np.uint8).reshape(image.height(), image.bytesPerLine())
+    return rows[:, :image.width() * 3].reshape(image.height(), image.width(), 3).copy()
+
+
+def foreground_fraction(image: np.ndarray) -> float:
+    """Fraction of pixels that differ from the background (a vertical gradient: each row's
+    background is the colour at its left edge)."""
+    background = image[:, :1, :].astype(int)
+    return float((np.abs(image.astype(int) - background).max(axis=2) > 24).mean())
+
+
+def distinct_colours(image: np.ndarray) -> int:
+    return len(np.unique(image.reshape(-1, 3), axis=0))
+
+
+class MessageBoxCloser:
+    """Closes every modal message box that appears, keeping its text (polls with a timer)."""
+
+    def __init__(self):
+        self.texts: list[str] = []
+        self.timer = QTimer()
+        self.timer.setInterval(50)
+        self.timer.timeout.connect(self._close)
+        self.timer.start()
+
+    def _close(self):
+        box = QApplication.activeModalWidget()
+        if isinstance(box, QMessageBox):
+            self.texts.append(box.text())
+            box.accept()
+
+    def stop(self):
+        self.timer.stop()
+
+
+def test_window_shows_the_template_face(window):
+    mesh = window.template
+    assert mesh is not None and mesh.n_vertices > 1000
+    assert window.viewport.actors.get("template") is not None
+    image = viewport_image(window)
+    assert distinct_colours(image) > 200, "the viewport looks blank"
+    assert 0.05 < foreground_fraction(image) < 0.9, "the face is missing or fills everything"
+    whole = window_image(window)
+    assert whole.shape[0] >= window.height() * 0.9 and distinct_colours(whole) > 200
+    assert not window.windowIcon().isNull()
+    assert window.statusBar().isVisible() and "template" in window.mesh_label.text()
+
+
+def test_menus_and_steps(window):
+    titles = [action.text() for action in window.menuBar().actions()]
+    assert titles == ["&File", "&View", "&Help"]
+    assert window.reset_camera_action.shortcut().toString() == "F"
+    items = [window.step_list.item(i) for i in range(window.step_list.count())]
+    assert [item.text().split()[-1] for item in items] == [s.label.split()[-1] for s in STEPS]
+    assert items[0].flags() & Qt.ItemFlag.ItemIsEnabled
+    for item in items[1:]:
+        assert not item.flags() & Qt.ItemFlag.ItemIsEnabled
+        assert item.toolTip().startswith("Not available yet")
+
+
+def test_file_open_shows_a_shared_target(window, qtbot, monkeypatch, target_file):
+    path = target_file("old-man-max")
+    before = viewport_image(window)
+    # Only the dialog is replaced; File > Open runs its real path from there.
+    monkeypatch.setattr(main_window_module.QFileDialog, "getOpenFileName",
+                        staticmethod(lambda *args, **kwargs: (str(path), "")))
+    window.open_action.trigger()
+    assert window.target is not None and window.target.path == path
+    assert window.target.mesh.n_vertices == 5272 and window.target.mesh.n_faces == 10540
+    assert window.viewport.actors.get("target") is not None
+    assert window.viewport.actors.get("template") is None
+    assert window.target_polydata.n_points == 5272
+    assert window.target_labels["vertices"].text() == "5,272"
+    assert window.target_labels["kind"].text() == "triangles"
+    after = viewport_image(window)
+    assert distinct_colours(after) > 200 and foreground_fraction(after) > 0.05
+    assert np.abs(after.astype(int) - before.astype(int)).max(axis=2).mean() > 5, "the view did not change"
+    assert window.recent_files()[0] == str(path.resolve())
+    assert path.name in window.windowTitle()
+
+    # View > Show template swaps the shown mesh, and back
+    window.show_template_action.setChecked(True)
+    assert window.viewport.actors.get("template") is not None and "target" not in window.viewport.actors
+    window.show_template_action.setChecked(False)
+    assert window.viewport.actors.get("target") is not None and "template" not in window.viewport.actors
+
+
+def test_a_point_cloud_is_drawn(window, make_file):
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(2000, 3)) * [1.0, 1.4, 0.6]
+    path = make_file("cloud.obj", "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in points))
+    assert window.open_file(path)
+    assert window.target.mesh.is_points
+    assert window.target_labels["kind"].text() == "points"
+    assert foreground_fraction(viewport_image(window)) > 0.01
+
+
+@pytest.mark.parametrize("name, content, reason", [
+    ("broken.obj", "v 1 2\nf 1 2 3\n", "line 1"),
+    ("missing.obj", None, "no such file"),
+    ("mesh.xyz", "1 2 3\n", "format"),
+])
+def test_a_bad_file_shows_the_reason_and_the_window_stays_up(window, qtbot, make_file, tmp_path,
+                                                             target_file, name, content, reason):
+    good = target_file("suzanne")
+    assert window.open_file(good)
+    path = make_file(name, content) if content is not None else tmp_path / name
+    closer = MessageBoxCloser()
+    try:
+        assert window.open_file(path) is False
+    finally:
+        closer.stop()
+    assert len(closer.texts) == 1
+    text = closer.texts[0]
+    assert name in text and reason in text.lower() and "\n" not in text
+    assert window.isVisible()
+    assert window.target.path == good, "a failed open must keep the previous target"
+    assert window.viewport.actors.get("target") is not None
+
+
+def test_dropping_a_file_opens_it(window, qtbot, target_file):
+    path = target_file("mediapipe-canonical")
+    mime = QMimeData()
+    mime.setUrls([QUrl.fromLocalFile(str(path))])
+    centre = QPointF(window.width() / 2, window.height() / 2)
+    # Qt delivers a drop only to the widget that accepted the drag entering it.
+    enter = QDragEnterEvent(centre, Qt.DropAction.CopyAction, mime,
+                            Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier)
+    QApplication.sendEvent(window, enter)
+    assert enter.isAccepted()
+    drop = QDropEvent(centre, Qt.DropAction.CopyAction, mime, Qt.MouseButton.LeftButton,
+                      Qt.KeyboardModifier.NoModifier)
+    QApplication.sendEvent(window, drop)
+    qtbot.waitUntil(lambda: window.target is not None, timeout=10000)
+    assert window.target.path == path and window.target.mesh.n_vertices == 468
+
+
+def test_recent_files_reopen(window, qtbot, target_file):
+    path = target_file("suzanne")
+    assert window.open_file(path)
+    window.target = None
+    actions = window.recent_menu.actions()
+    assert actions and actions[0].text() == path.name
+    actions[0].trigger()
+    assert window.target is not None and window.target.path.resolve() == path.resolve()
+
+
+def test_close_closes_the_plotter(qtbot):
+    win = MainWindow()
+    qtbot.addWidget(win)
+    win.show()
+    qtbot.waitExposed(win)
+    win.close()
+    assert win.viewport._closed
+
+
+def test_faceapp_gui_file_opens_the_window(qapp, target_file):
+    """``faceapp gui FILE`` through the CLI: the window comes up with FILE loaded."""
+    from faceapp.cli.main import main
+
+    path = target_file("suzanne")
+    seen = {"polls": 0}
+
+    def check_and_close():
+        seen["polls"] += 1
+        windows = [w for w in QApplication.topLevelWidgets() if isinstance(w, MainWindow) and w.isVisible()]
+        if windows and windows[0].target is not None:
+            seen["vertices"] = windows[0].target.mesh.n_vertices
+            windows[0].close()
+        elif seen["polls"] > 400:  # 20 s: give up, but do not hang the suite
+            for w in windows:
+                w.close()
+
+    poll = QTimer()
+    poll.setInterval(50)
+    poll.timeout.connect(check_and_close)
+    poll.start()
+    try:
+        assert main(["gui", str(path)]) == 0
+    finally:
+        poll.stop()
+    assert seen.get("vertices") == 507
