@@ -72,6 +72,10 @@ class ExportError(FaceappError):
     """An export failed (nothing partial is left behind)."""
 
 
+class ExportCancelled(ExportError):
+    """The user cancelled an export (nothing partial is left behind)."""
+
+
 class CurveError(FaceappError):
     """AU temporal curve parameters are unusable (onset after peak, amplitude out of range...)."""
 
