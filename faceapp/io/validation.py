@@ -172,7 +172,7 @@ def decode_text(path, data: bytes, what: str = "text") -> tuple[str, list[str]]:
         return data.decode("latin-1"), [f"not valid UTF-8 (byte {error.start}); read as Latin-1"]
 
 
-def parse_numbers(path, text, what: str = "data", line_offset: int = 0) -> np.ndarray:
+def parse_numbers(path, text, what: str = "data", line_offset: int = 0, line_numbers: bool = True) -> np.ndarray:
     """(m,) float64 of every whitespace-separated number in ``text`` (str or bytes).
 
     Raises MeshFormatError naming the first token that is not a number and its line.
@@ -184,13 +184,14 @@ def parse_numbers(path, text, what: str = "data", line_offset: int = 0) -> np.nd
     except ValueError:
         pass
     for number, line in enumerate(text.splitlines(), start=1 + line_offset):
+        where = f"line {number}: " if line_numbers else ""
         for token in line.split():
             try:
                 float(token)
             except ValueError:
-                raise MeshFormatError(path, f"line {number}: {token[:30]!r} is not a number in the {what}") from None
+                raise MeshFormatError(path, f"{where}{token[:30]!r} is not a number in the {what}") from None
             if "_" in token or token.lower().startswith(("0x", "-0x", "+0x")):
-                raise MeshFormatError(path, f"line {number}: {token[:30]!r} is not a number in the {what}")
+                raise MeshFormatError(path, f"{where}{token[:30]!r} is not a number in the {what}")
     raise MeshFormatError(path, f"unreadable numbers in the {what}")
 
 
