@@ -1,0 +1,97 @@
+"""Per-frame mesh sequences: ``frame_0001.obj``, ``frame_0001.ply`` ... of the animated target.
+
+Every frame is the target in its own topology and vertex order (vertex ``i`` of every file is
+vertex ``i`` of the target), with its UVs, groups and materials, written with faceapp's own
+OBJ and PLY writers (:func:`faceapp.io.obj.format_obj`, :func:`faceapp.io.ply.format_ply`).
+The file's own normals are dropped: they belong to the neutral shape and would be wrong on a
+deformed frame (consumers recompute them). A ``manifest.json`` lists the files, the frame rate
+and the frame times.
+
+The whole sequence is written into a temporary folder beside the destination and moved in
+when complete (:func:`faceapp.io.export_support.atomic_folder`): a failed or cancelled export
+leaves the destination as it was.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from faceapp.core.mesh import Mesh
+from faceapp.errors import ExportError
+from faceapp.io.export_support import Cancel, Progress, atomic_folder, check_cancelled, report
+
+FRAME_FORMATS = ("obj", "ply")
+MANIFEST_NAME = "manifest.json"
+
+
+def frame_file_name(index: int, fmt: str, count: int, prefix: str = "frame") -> str:
+    """``frame_0001.obj`` for index 0 (numbers start at 1, at least 4 digits, enough for ``count``)."""
+    digits = max(4, len(str(count)))
+    return f"{prefix}_{index + 1:0{digits}d}.{fmt}"
+
+
+def _frame_bytes(mesh: Mesh, fmt: str) -> bytes:
+    if fmt == "obj":
+        from faceapp.io.obj import format_obj
+
+        return format_obj(mesh).encode("utf-8")
+    from faceapp.io.ply import format_ply
+
+    return format_ply(mesh, binary=True)
+
+
+def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | None = None,
+                 formats: Iterable[str] = FRAME_FORMATS, *, fps: float | None = None,
+                 metadata: Mapping | None = None, prefix: str = "frame",
+                 progress: Progress | None = None, cancel: Cancel | None = None) -> list[Path]:
+    """Write one mesh file per frame and format into ``folder`` (replaced as a whole).
+
+    mesh    : the target (topology, UVs, groups, materials are kept)
+    frames  : (f, N, 3) array or any iterable of (N, 3) positions (e.g. a generator evaluating
+              frames lazily); ``count`` is its length when it has none
+    formats : subset of ("obj", "ply")
+    fps     : frame rate recorded in the manifest with the frame times
+    returns : the written files (in the final folder), frame by frame
+    """
+    formats = tuple(dict.fromkeys(f.lower() for f in formats))
+    unknown = [f for f in formats if f not in FRAME_FORMATS]
+    if unknown or not formats:
+        raise ExportError(f"frame formats must be among {', '.join(FRAME_FORMATS)}, got {', '.join(unknown) or 'none'}")
+    if count is None:
+        count = len(frames)  # type: ignore[arg-type]
+    folder = Path(folder)
+    base = replace(mesh, normals=None, face_normals=None, vertex_normals=None)
+    names: list[list[str]] = []
+    with atomic_folder(folder) as temp:
+        for index, positions in enumerate(frames):
+            check_cancelled(cancel)
+            if index >= count:
+                raise ExportError(f"more frames than the {count} announced")
+            positions = np.asarray(positions, dtype=np.float64)
+            if positions.shape != mesh.vertices.shape:
+                raise ExportError(f"frame {index + 1} has shape {positions.shape}, the target {mesh.vertices.shape}")
+            frame_mesh = replace(base, vertices=positions)
+            row = []
+            for fmt in formats:
+                name = frame_file_name(index, fmt, count, prefix)
+                (temp / name).write_bytes(_frame_bytes(frame_mesh, fmt))
+                row.append(name)
+            names.append(row)
+            report(progress, index + 1, count, f"frame {index + 1}/{count}")
+        if len(names) != count:
+            raise ExportError(f"got {len(names)} frames, expected {count}")
+        manifest = {"schema": "faceapp-frames", "version": 1, "frames": count, "formats": list(formats),
+                    "files": names, "vertices": mesh.n_vertices, "polygons": mesh.n_faces}
+        if fps is not None:
+            manifest["fps"] = fps
+            manifest["times"] = (np.arange(count) / fps).tolist()
+        if metadata:
+            manifest["metadata"] = dict(metadata)
+        (temp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+        check_cancelled(cancel)
+    return [folder / name for row in names for name in row]
