@@ -1,0 +1,114 @@
+"""Perfect-correspondence cases for the transfer and mapping tests (ICT-FaceKit, shared data).
+
+An ICT identity's conformed template is exactly the template evaluated on the identity mesh,
+and the model's expressions add to any identity, so the true deviation of every shape on that
+identity is the source deviation itself. Until the template resources exist, the template is
+stood in for by the ICT narrow face region (vertices 0..6705, faces 0..6559, fan-triangulated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+import faceapp
+from faceapp.core.mesh import Mesh
+
+ICT_NARROW_VERTICES = 6706
+ICT_NARROW_FACES = 6560
+#: identity coefficients of the test identities (ICT identity modes 0..9, as shipped)
+IDENTITY_SEED = 7
+IDENTITY_SPREAD = 1.5
+
+
+def ict_folder():
+    return faceapp.shared_data_dir() / "ict-facekit" / "FaceXModel"
+
+
+def read_obj_positions(path) -> np.ndarray:
+    """(n, 3) float: the ``v`` lines of an OBJ (fast path for the many same-topology ICT shapes)."""
+    with open(path, "rb") as handle:
+        lines = [line[2:] for line in handle if line.startswith(b"v ")]
+    return np.array(b" ".join(lines).split(), dtype=np.float64).reshape(-1, 3)
+
+
+@lru_cache(maxsize=1)
+def ict_neutral_mesh() -> Mesh:
+    from faceapp.io.obj import parse_obj
+
+    mesh, _ = parse_obj((ict_folder() / "generic_neutral_mesh.obj").read_text())
+    return mesh
+
+
+@lru_cache(maxsize=64)
+def ict_positions(name: str) -> np.ndarray:
+    return read_obj_positions(ict_folder() / f"{name}.obj")
+
+
+@lru_cache(maxsize=4)
+def ict_identity(k: int) -> np.ndarray:
+    """(26719, 3) float: a test identity: the neutral plus a fixed random mix of the 10 modes."""
+    neutral = ict_neutral_mesh().vertices
+    coefficients = np.random.default_rng(IDENTITY_SEED + k).normal(0.0, IDENTITY_SPREAD, 10)
+    modes = np.stack([ict_positions(f"identity{i:03d}") - neutral for i in range(10)])
+    return neutral + np.einsum("k,knd->nd", coefficients, modes)
+
+
+def ict_narrow_face() -> Mesh:
+    mesh = ict_neutral_mesh()
+    end = mesh.face_offsets[ICT_NARROW_FACES]
+    return Mesh(mesh.vertices[:ICT_NARROW_VERTICES], mesh.face_vertices[:end],
+                mesh.face_offsets[:ICT_NARROW_FACES + 1])
+
+
+@dataclass(frozen=True, eq=False)
+class IctCase:
+    """A template on the ICT source with some expression shapes and test identities."""
+
+    neutral: np.ndarray            # (n, 3) source neutral on the template
+    triangles: np.ndarray          # (t, 3)
+    rim: np.ndarray                # (r,)
+    shape_names: tuple[str, ...]
+    deviations: np.ndarray         # (s, n, 3)
+    embed_triangles: np.ndarray    # (n, 3) ICT vertex indices of the triangle holding each vertex
+    embed_barycentric: np.ndarray  # (n, 3)
+    n_identities: int
+
+    @property
+    def n(self) -> int:
+        return len(self.neutral)
+
+    def on_template(self, ict_vertices) -> np.ndarray:
+        """(n, 3) float: an ICT-topology array (26719, 3) evaluated on the template."""
+        v = np.asarray(ict_vertices)
+        return np.einsum("nk,nkd->nd", self.embed_barycentric, v[self.embed_triangles])
+
+    def identity_neutral(self, k: int) -> np.ndarray:
+        """(n, 3) float: the conformed template of test identity ``k`` (perfect correspondence)."""
+        return self.on_template(ict_identity(k))
+
+
+def ict_case(shapes, identities: int = 3) -> IctCase:
+    """The stand-in template (ICT narrow face region) with ``shapes`` and ``identities``."""
+    face = ict_narrow_face()
+    neutral_all = ict_neutral_mesh().vertices
+    n = face.n_vertices
+    rim = max(face.boundary_loops, key=len)
+    deviations = np.stack([ict_positions(s)[:n] - neutral_all[:n] for s in shapes])
+    embed = np.repeat(np.arange(n)[:, None], 3, axis=1)
+    bary = np.tile([1.0, 0.0, 0.0], (n, 1))
+    return IctCase(face.vertices, face.triangles, rim, tuple(shapes), deviations, embed, bary, identities)
+
+
+def relative_errors(predicted, truth):
+    """Per shape: (relative error, p95 / largest true displacement, p99 / largest), each (s,).
+
+    relative error = mean |error| / mean |true displacement| (a face left unmoved scores 1.0).
+    """
+    error = np.linalg.norm(np.asarray(predicted) - truth, axis=-1)
+    size = np.linalg.norm(truth, axis=-1)
+    largest = np.maximum(size.max(axis=-1), 1e-300)
+    rel = error.mean(axis=-1) / np.maximum(size.mean(axis=-1), 1e-300)
+    return rel, np.percentile(error, 95, axis=-1) / largest, np.percentile(error, 99, axis=-1) / largest
