@@ -2,8 +2,7 @@
 
 An ICT identity's conformed template is exactly the template evaluated on the identity mesh,
 and the model's expressions add to any identity, so the true deviation of every shape on that
-identity is the source deviation itself. Until the template resources exist, the template is
-stood in for by the ICT narrow face region (vertices 0..6705, faces 0..6559, fan-triangulated).
+identity is the source deviation itself (the template's deviation).
 """
 
 from __future__ import annotations
@@ -90,16 +89,17 @@ class IctCase:
         return self.on_template(ict_identity(k))
 
 
-def ict_case(shapes, identities: int = 3) -> IctCase:
-    """The stand-in template (ICT narrow face region) with ``shapes`` and ``identities``."""
-    face = ict_narrow_face()
-    neutral_all = ict_neutral_mesh().vertices
-    n = face.n_vertices
-    rim = max(face.boundary_loops, key=len)
-    deviations = np.stack([ict_positions(s)[:n] - neutral_all[:n] for s in shapes])
-    embed = np.repeat(np.arange(n)[:, None], 3, axis=1)
-    bary = np.tile([1.0, 0.0, 0.0], (n, 1))
-    return IctCase(face.vertices, face.triangles, rim, tuple(shapes), deviations, embed, bary, identities)
+def ict_case(shapes=None, identities: int = 3, level: str = "dense") -> IctCase:
+    """A template level with ``shapes`` (default: all 55) and ``identities`` test identities."""
+    from faceapp.io.template import load_template
+
+    template = load_template()
+    lvl = template.level(level)
+    names = tuple(lvl.shape_names if shapes is None else shapes)
+    deviations = np.stack([np.asarray(lvl.deviation(s), dtype=np.float64) for s in names])
+    embed = template.ict_region_triangles[lvl.ict_triangles]
+    return IctCase(np.asarray(lvl.neutral), np.asarray(lvl.triangles), np.asarray(lvl.rim), names, deviations,
+                   embed, np.asarray(lvl.ict_barycentric), identities)
 
 
 def relative_errors(predicted, truth):
