@@ -124,6 +124,9 @@ OPENING_BLEND_DISTANCE = 0.12
 #: Boundary loops are sampled a little finer than the interior (keeps rim triangles round).
 BOUNDARY_SPACING_RATIO = 0.9
 LLOYD_ITERATIONS = 60
+#: Rounds of tangential relaxation (on the ICT surface) and Delaunay flips after triangulating.
+RELAX_ROUNDS = 3
+RELAX_STEPS = 4
 SEED = 20240601
 FORMAT_VERSION = 1
 
@@ -622,12 +625,62 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
     triangles = constrained_delaunay(points_uv, segments, hole_ghosts)
     triangles = domain_triangles(triangles, segments, points_uv, region_locator, first_fill)
     triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
-    triangles = triangles[np.lexsort((triangles[:, 2], triangles[:, 1], triangles[:, 0]))]
     embedding = Embedding(np.concatenate([e.triangle for e in boundary_embeddings] + [interior_embedding.triangle]),
                           np.vstack([e.barycentric for e in boundary_embeddings] + [interior_embedding.barycentric]))
+    for _ in range(RELAX_ROUNDS):
+        embedding = relax_interior(source, triangles, embedding, n_boundary, uv, region_locator, first_fill)
+        points_xyz = embedding.evaluate(v, tri)
+        points_uv = embedding.evaluate(uv, tri)
+        triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
+    triangles = triangles[np.lexsort((triangles[:, 2], triangles[:, 1], triangles[:, 0]))]
     return {"triangles": triangles.astype(np.int64), "embedding": embedding, "uv": points_uv,
             "loops": loops_out, "loop_positions": boundary_position, "base_spacing": base, "diagonal": diagonal,
             "region_uv": uv, "region_locator": region_locator, "first_fill": first_fill}
+
+
+def relax_interior(source: SourceFace, triangles, embedding: Embedding, n_fixed: int, region_uv,
+                   locator: PlanarLocator, first_fill: int, steps: int = RELAX_STEPS, rate: float = 0.5) -> Embedding:
+    """Tangential Laplacian relaxation of the interior vertices, kept on the ICT surface.
+
+    Each step moves every vertex after the first ``n_fixed`` (the boundary samples) half way
+    toward the mean of its neighbours, within its tangent plane, then projects it back onto the
+    ICT face near its flat position; a move that would fold a triangle in the flat map is undone.
+
+    triangles : (t, 3) int, region_uv : (n_ict, 2) float
+    """
+    from faceapp.core.geometry import vertex_normals
+
+    v, tri = source.vertices, source.triangles
+    t = np.asarray(triangles)
+    n = len(embedding.triangle)
+    pairs = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+    degree = np.bincount(pairs.ravel(), minlength=n).astype(np.float64)
+    current = embedding
+    for _ in range(steps):
+        xyz = current.evaluate(v, tri)
+        flat = current.evaluate(region_uv, tri)
+        total = np.zeros_like(xyz)
+        np.add.at(total, pairs[:, 0], xyz[pairs[:, 1]])
+        np.add.at(total, pairs[:, 1], xyz[pairs[:, 0]])
+        move = total / degree[:, None] - xyz
+        normal = vertex_normals(xyz, t)
+        move -= np.einsum("ij,ij->i", move, normal)[:, None] * normal
+        free = np.arange(n_fixed, n)
+        moved = project_to_region(xyz[free] + rate * move[free], flat[free], source, locator, first_fill)
+        triangle = current.triangle.copy()
+        bary = current.barycentric.copy()
+        triangle[free], bary[free] = moved.triangle, moved.barycentric
+        candidate = Embedding(triangle, bary)
+        new_flat = candidate.evaluate(region_uv, tri)
+        folded = signed_areas_2d(new_flat, t) <= 0
+        if folded.any():
+            undo = np.unique(t[folded])
+            undo = undo[undo >= n_fixed]
+            triangle[undo], bary[undo] = current.triangle[undo], current.barycentric[undo]
+            candidate = Embedding(triangle, bary)
+        current = candidate
+    return current
 
 
 # ---------------------------------------------------------------------------- triangulation
@@ -814,7 +867,8 @@ def midpoint_subdivision(triangles, n_vertices: int):
     return dense, edges, stencil
 
 
-def project_to_region(points, points_uv, source: SourceFace, coarse: dict, candidates: int = 48) -> Embedding:
+def project_to_region(points, points_uv, source: SourceFace, locator: "PlanarLocator", first_fill: int,
+                      candidates: int = 48) -> Embedding:
     """Closest points on the ICT region to 3D ``points``, searched among the ICT triangles near
     each point's flat position ``points_uv`` (so a point never lands on the other lip or lid).
 
@@ -822,8 +876,6 @@ def project_to_region(points, points_uv, source: SourceFace, coarse: dict, candi
     """
     import trimesh
 
-    locator: PlanarLocator = coarse["region_locator"]
-    first_fill = coarse["first_fill"]
     _, index = locator.tree.query(points_uv, k=candidates)
     index = np.where(index < first_fill, index, -1)
     m, k = index.shape
@@ -879,7 +931,7 @@ def build_dense(source: SourceFace, coarse: dict):
     d_tri, edges, stencil = midpoint_subdivision(c_tri, n)
     midpoint = 0.5 * (c_xyz[edges[:, 0]] + c_xyz[edges[:, 1]])
     mid_uv = 0.5 * (coarse["uv"][edges[:, 0]] + coarse["uv"][edges[:, 1]])
-    embedding = project_to_region(midpoint, mid_uv, source, coarse)
+    embedding = project_to_region(midpoint, mid_uv, source, coarse["region_locator"], coarse["first_fill"])
     triangle, bary = embedding.triangle.copy(), embedding.barycentric.copy()
     edge_index = {(int(a), int(b)): i for i, (a, b) in enumerate(edges.tolist())}
     loops = {}
