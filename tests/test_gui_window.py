@@ -215,3 +215,21 @@ def test_faceapp_gui_file_opens_the_window(qapp, target_file):
     finally:
         poll.stop()
     assert seen.get("vertices") == 507
+
+
+def test_without_template_resources_the_window_says_so_and_still_opens_files(qtbot, monkeypatch,
+                                                                               tmp_path, target_file):
+    monkeypatch.setenv("FACEAPP_RESOURCES", str(tmp_path))
+    main_window_module.template_face.cache_clear()
+    try:
+        win = MainWindow()
+        qtbot.addWidget(win)
+        win.show()
+        qtbot.waitExposed(win)
+        assert win.template is None
+        assert win.viewport.actors.get("hint") is not None
+        assert win.open_file(target_file("suzanne"))
+        assert "hint" not in win.viewport.actors
+        win.close()
+    finally:
+        main_window_module.template_face.cache_clear()

@@ -55,13 +55,9 @@ FORBIDDEN_PACKAGES = {
 PYVISTA_IN_IO = {
     "faceapp.io.vtk",            # reading and writing .vtk/.vtp files
     "faceapp.io.render_views",   # off-screen renderings for the landmark detector
-    "faceapp.io.export_frames",  # off-screen frames of the animation
     "faceapp.io.export_video",   # off-screen frames encoded to video
 }
-PYVISTA_IN_TOOLS = {
-    "faceapp.tools.build_template",   # renders docs/landmarks*.png off-screen
-    "faceapp.tools.landmark_figure",
-}
+PYVISTA_IN_TOOLS: set[str] = set()  # none yet (a figure renderer would be named here)
 # Top-level modules outside the layers (``faceapp/__init__.py``, ``errors.py``) are "base";
 # ``__main__`` is the entry point (it imports the cli).
 ENTRY_POINTS = {"faceapp.__main__"}

@@ -65,29 +65,15 @@ def icon_path() -> Path | None:
 
 @lru_cache(maxsize=1)
 def template_face() -> Mesh | None:
-    """The template face to show: the dense template level, else the ICT narrow face region.
+    """The template face to show (the dense template level), or None when its resources are
+    missing or broken (the viewport then says so)."""
+    from faceapp.io.template import load_template
 
-    Returns None when neither the template resources nor the shared ICT data are available.
-    """
     try:
-        from faceapp.io.template import load_template
-
         level = load_template().dense
-        return Mesh.from_triangles(level.neutral, level.triangles)
-    except (ImportError, FaceappError):
-        pass
-    # Stand-in until the template resources exist: ICT vertices 0..6705, faces 0..6559.
-    path = faceapp.shared_data_dir() / "ict-facekit" / "FaceXModel" / "generic_neutral_mesh.obj"
-    try:
-        from faceapp.io.obj import parse_obj
-
-        mesh, _ = parse_obj(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except FaceappError:
         return None
-    n_vertices, n_faces = 6706, 6560
-    end = mesh.face_offsets[n_faces]
-    return Mesh(vertices=mesh.vertices[:n_vertices], face_vertices=mesh.face_vertices[:end],
-                face_offsets=mesh.face_offsets[:n_faces + 1])
+    return Mesh.from_triangles(level.neutral, level.triangles)
 
 
 class MainWindow(QMainWindow):
@@ -259,7 +245,7 @@ class MainWindow(QMainWindow):
         """Show the template face alone (the start screen, and View > Show template)."""
         self.viewport.remove_actor("target", render=False)
         if self.template is None:
-            self.viewport.add_text("Template face not found: File > Open a target", name="hint",
+            self.viewport.add_text("Template resources not found: File > Open a target", name="hint",
                                    position="upper_left", font_size=12, color="white")
             self.mesh_label.setText("")
         else:
