@@ -57,7 +57,9 @@ PYVISTA_IN_IO = {
     "faceapp.io.render_views",   # off-screen renderings for the landmark detector
     "faceapp.io.export_video",   # off-screen frames encoded to video
 }
-PYVISTA_IN_TOOLS: set[str] = set()  # none yet (a figure renderer would be named here)
+PYVISTA_IN_TOOLS = {
+    "faceapp.tools.build_template",  # renders the docs/landmarks*.png figures off-screen
+}
 # Top-level modules outside the layers (``faceapp/__init__.py``, ``errors.py``) are "base";
 # ``__main__`` is the entry point (it imports the cli).
 ENTRY_POINTS = {"faceapp.__main__"}
