@@ -35,11 +35,44 @@ def frame_file_name(index: int, fmt: str, count: int, prefix: str = "frame") -> 
     return f"{prefix}_{index + 1:0{digits}d}.{fmt}"
 
 
-def _frame_bytes(mesh: Mesh, fmt: str) -> bytes:
-    if fmt == "obj":
+class _ObjFrames:
+    """OBJ text of many frames of one mesh: only the ``v`` lines change from frame to frame.
+
+    :func:`faceapp.io.obj.format_obj` formats the whole mesh once; every frame then reuses
+    its text before and after the vertex block (UVs, normals, groups, materials, faces) and
+    formats just its positions the way ``format_obj`` does (``repr``: exact round trip), keeping
+    any per-vertex colours. If the block cannot be found, every frame is formatted in full.
+    """
+
+    def __init__(self, mesh: Mesh):
         from faceapp.io.obj import format_obj
 
-        return format_obj(mesh).encode("utf-8")
+        self.mesh = mesh
+        text = format_obj(mesh)
+        lines = text.split("\n")
+        starts = [i for i, line in enumerate(lines) if line.startswith("v ")]
+        n = mesh.n_vertices
+        self.simple = len(starts) == n and (n == 0 or starts[-1] - starts[0] == n - 1)
+        if self.simple and n:
+            first, last = starts[0], starts[-1]
+            self.prefix = "\n".join(lines[:first]) + ("\n" if first else "")
+            self.suffix = "\n" + "\n".join(lines[last + 1:])
+            self.tails = [line.split(" ", 4)[4:] for line in lines[first:last + 1]]
+            self.tails = [(" " + t[0]) if t else "" for t in self.tails]
+
+    def text(self, positions: np.ndarray) -> str:
+        if not self.simple or self.mesh.n_vertices == 0:
+            from faceapp.io.obj import format_obj
+
+            return format_obj(replace(self.mesh, vertices=positions))
+        rows = positions.tolist()
+        body = "\n".join([f"v {x!r} {y!r} {z!r}{tail}" for (x, y, z), tail in zip(rows, self.tails)])
+        return self.prefix + body + self.suffix
+
+
+def _frame_bytes(mesh: Mesh, fmt: str, obj_frames: _ObjFrames | None = None) -> bytes:
+    if fmt == "obj":
+        return obj_frames.text(mesh.vertices).encode("utf-8")
     from faceapp.io.ply import format_ply
 
     return format_ply(mesh, binary=True)
@@ -67,6 +100,7 @@ def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | 
     folder = Path(folder)
     base = replace(mesh, normals=None, face_normals=None, vertex_normals=None)
     names: list[list[str]] = []
+    obj_frames = _ObjFrames(base) if "obj" in formats else None
     with atomic_folder(folder) as temp:
         for index, positions in enumerate(frames):
             check_cancelled(cancel)
@@ -79,7 +113,7 @@ def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | 
             row = []
             for fmt in formats:
                 name = frame_file_name(index, fmt, count, prefix)
-                (temp / name).write_bytes(_frame_bytes(frame_mesh, fmt))
+                (temp / name).write_bytes(_frame_bytes(frame_mesh, fmt, obj_frames))
                 row.append(name)
             names.append(row)
             report(progress, index + 1, count, f"frame {index + 1}/{count}")

@@ -55,21 +55,57 @@ def atomic_folder(path) -> Iterator[Path]:
     try:
         yield temp
         os.chmod(temp, 0o777 & ~_UMASK)  # mkdtemp gives 0700; a plain mkdir would give this
-        old = None
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=parent))
-            os.replace(path, old / path.name)
-        try:
-            os.replace(temp, path)
-        except BaseException:
-            if old is not None:
-                os.replace(old / path.name, path)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_path(temp, path)
     except BaseException:
         shutil.rmtree(temp, ignore_errors=True)
         raise
+
+
+def replace_path(source, destination) -> None:
+    """Move the file or folder ``source`` to ``destination``, replacing what is there.
+
+    An existing folder cannot be replaced in one ``os.replace``: it is moved aside first,
+    put back if the move fails, and deleted after.
+    """
+    source, destination = Path(source), Path(destination)
+    if not (destination.is_dir() and not destination.is_symlink()):
+        os.replace(source, destination)
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f".{destination.name}.", suffix=".old", dir=destination.parent))
+    os.replace(destination, aside / destination.name)
+    try:
+        os.replace(source, destination)
+    except BaseException:
+        os.replace(aside / destination.name, destination)
+        shutil.rmtree(aside, ignore_errors=True)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def staging_folder(out_dir) -> Iterator[Path]:
+    """Yield a hidden temporary folder inside ``out_dir`` (created if needed) to build outputs in.
+
+    On success every top-level entry of it replaces the entry of the same name in ``out_dir``
+    (see :func:`replace_path`); on any error or cancellation it is deleted and ``out_dir``
+    keeps exactly what it had.
+    """
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".faceapp-export.", suffix=".tmp", dir=out_dir))
+    except OSError as error:
+        raise ExportError(f"{out_dir}: cannot create the output folder ({error.strerror or error})") from None
+    try:
+        yield staging
+        for entry in sorted(staging.iterdir()):
+            if entry.is_dir():
+                os.chmod(entry, 0o777 & ~_UMASK)
+            replace_path(entry, out_dir / entry.name)
+    except OSError as error:
+        raise ExportError(f"{out_dir}: cannot write ({error.strerror or error})") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _read_umask() -> int:
