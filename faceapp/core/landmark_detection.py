@@ -224,28 +224,33 @@ def frame_target(vertices) -> tuple[np.ndarray, float, float]:
 
 
 def candidate_views(vertices, min_angle_degrees: float = 20.0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(forward, up) pairs of the view search: world axes, then principal axes not already near one.
+    """(forward, up) pairs of the view search: world axes first, then principal axes not near one.
 
-    For each axis ``d`` (the face's outward normal candidate; the camera looks along ``-d``)
-    four up vectors 90 degrees apart, taken from the same axis set.
+    For each axis ``d`` (a candidate outward face normal; the camera looks along ``-d``) four
+    up vectors 90 degrees apart from the same axis set. The list is ordered in rounds: first
+    every direction with its most conventional up (+Y, then +Z, then +X), then the others,
+    so a target in a usual orientation is found within the first few views.
     """
     v = as_points(vertices, "vertices")
     centered = v - v.mean(axis=0)
     _, vectors = np.linalg.eigh(centered.T @ centered)
-    sets = [np.eye(3), vectors.T[::-1]]
     chosen: list[np.ndarray] = []
-    views = []
     cos_limit = np.cos(np.radians(min_angle_degrees))
-    for axes in sets:
-        for i in range(3):
+    views = []
+    for axes in (np.eye(3), vectors.T[::-1]):
+        rounds: list[list[tuple[np.ndarray, np.ndarray]]] = [[], [], [], []]
+        for i in (2, 1, 0):  # world: faces along +-Z are the most common, then Z-up (+-Y)
             for sign in (1.0, -1.0):
                 normal = sign * axes[i]
                 if any(float(normal @ c) > cos_limit for c in chosen):
                     continue
                 chosen.append(normal)
-                others = [axes[j] for j in range(3) if j != i]
-                for up in (others[0], others[1], -others[0], -others[1]):
-                    views.append((-normal, up))
+                ups = [sign_up * axes[j] for sign_up in (1.0, -1.0) for j in range(3) if j != i]
+                # conventional first: the up most aligned with +Y, then +Z, then +X
+                ups.sort(key=lambda u: (-round(float(u[1]), 6), -round(float(u[2]), 6), -round(float(u[0]), 6)))
+                for k, up in enumerate(ups):
+                    rounds[k].append((-normal, up))
+        views.extend(view for round_views in rounds for view in round_views)
     return views
 
 
@@ -312,7 +317,12 @@ def estimate_view(observation: Observation, surface, canonical, tolerance: float
 class DetectionResult:
     """The outcome of :func:`search_views`.
 
-    estimate   : the view the landmarks are read from
+    estimate   : the view the landmarks are read from (its detector points, pose, view)
+    positions  : (p, 3) float  detector points on the surface: the consensus of the kept view
+                 and its jittered neighbours (the kept view's own points without them)
+    normals    : (p, 3) float  unit target normals at ``positions``
+    spread     : (p,) float    median distance of the views' points to the consensus, as a
+                 fraction of the face size (0 with a single view)
     confidence : (p,) float in [0, 1] per detector point
     views      : number of views rendered
     refined    : whether the refined (face-normal) view was kept
@@ -320,6 +330,9 @@ class DetectionResult:
     """
 
     estimate: ViewEstimate
+    positions: np.ndarray
+    normals: np.ndarray
+    spread: np.ndarray
     confidence: np.ndarray
     views: int
     refined: bool
@@ -341,17 +354,21 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
 
 
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
-                 min_quality: float = 0.3, good_enough: float = 0.75, max_turn_degrees: float = 50.0,
-                 max_jump: float = 0.08) -> DetectionResult:
+                 min_quality: float = 0.3, good_enough: float = 0.8, max_turn_degrees: float = 50.0,
+                 max_jump: float = 0.08, max_views: int = 60,
+                 jitter_degrees: float = 10.0) -> DetectionResult:
     """Find the most frontal confident face view of a target and read the detector's points off it.
 
-    1. whole-object views along the world axes (four up vectors each), then along principal
-       axes unless a world-axis view already reached ``good_enough`` quality;
-    2. the best view (detector score x frontality from the canonical-face pose) is refined
-       once: looking along the estimated face normal, roll corrected, zoomed onto the face;
-       the refined view is kept unless it turns more than ``max_turn_degrees`` away, detects
-       worse, or moves the points by more than ``max_jump`` (median, fraction of face size);
-    3. per-point confidence (see :func:`point_confidence`).
+    1. whole-object views (:func:`candidate_views`: world axes, then principal axes, four up
+       vectors each);
+    2. every view whose detection reaches ``min_quality`` (detector score x frontality from
+       the canonical-face pose) is refined once (:func:`refine_estimate`): looking along the
+       estimated face normal, roll corrected, zoomed onto the face;
+    3. the search stops at the first refined view of ``good_enough`` quality, else keeps the
+       best after all candidates (at most ``max_views`` renderings);
+    4. the kept view and four views turned by ``jitter_degrees`` around it are merged
+       (:func:`view_consensus`); their spread measures how well each point is determined;
+    5. per-point confidence (:func:`point_confidence`).
 
     observer  : view -> Observation or None (renders the target and runs the detector)
     vertices  : (n, 3) float the target's vertices (for framing and principal axes)
@@ -364,67 +381,139 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     pixel = 2.2 * frame_radius / size
     distance = 1.5 * radius
     log: list[str] = []
-    best: ViewEstimate | None = None
+    best: tuple[ViewEstimate, ViewEstimate | None] | None = None
+    best_seen = None
     views = 0
-    world = candidate_views(vertices)
-    for index, (forward, up) in enumerate(world):
-        if index == 24 and best is not None and best.quality >= good_enough:
-            break  # the world axes found a clearly frontal face: skip the principal axes
+    for forward, up in candidate_views(vertices):
+        if views >= max_views:
+            break
         view = OrthoView.looking(center, forward, up, pixel, size, distance)
         views += 1
         observation = observer(view)
         if observation is None:
             continue
         estimate = estimate_view(observation, surface, canonical)
-        if best is None or estimate.quality > best.quality:
-            best = estimate
-    if best is None or best.quality < min_quality:
-        found = "no face" if best is None else f"best face score {best.observation.score:.2f}, frontality {best.frontality:.2f}"
+        if best_seen is None or estimate.quality > best_seen.quality:
+            best_seen = estimate
+        if estimate.quality < min_quality:
+            continue
+        chosen, first, used, lines = refine_estimate(observer, estimate, surface, canonical, size,
+                                                     max_turn_degrees=max_turn_degrees, max_jump=max_jump)
+        views += used
+        log.append(f"view {views}: score {estimate.observation.score:.3f} frontality {estimate.frontality:.3f}")
+        log.extend(lines)
+        if best is None or chosen.quality > best[0].quality:
+            best = (chosen, first)
+        if best[0].quality >= good_enough:
+            break
+    if best is None:
+        found = ("no face" if best_seen is None else
+                 f"best face score {best_seen.observation.score:.2f}, frontality {best_seen.frontality:.2f}")
         raise NoFaceFoundError(f"no confident face in {views} rendered views ({found})")
-    log.append(f"search: {views} views, best score {best.observation.score:.3f} frontality {best.frontality:.3f}")
-
-    # refine along the face normal
-    first = best
-    view = refined_view(first, size)
-    turn = float(np.degrees(np.arccos(np.clip(-view.forward @ -first.observation.view.forward, -1, 1))))
-    refined = False
-    chosen = first
-    if turn <= max_turn_degrees:
-        views += 1
-        observation = observer(view)
-        if observation is not None:
-            second = estimate_view(observation, surface, canonical)
-            jump = float(np.median(np.linalg.norm(second.positions - first.positions, axis=1))) / first.face_size
-            log.append(f"refine: turned {turn:.1f} deg, score {second.observation.score:.3f} "
-                       f"frontality {second.frontality:.3f}, median move {100 * jump:.1f}% of face size")
-            if second.quality >= 0.8 * first.quality and jump <= max_jump:
-                chosen, refined = second, True
-            else:
-                log.append("refine: rejected (worse detection or large jump); kept the search view")
-        else:
-            log.append("refine: no face in the refined view; kept the search view")
-    else:
-        log.append(f"refine: skipped (would turn {turn:.1f} deg)")
-    confidence = point_confidence(chosen, first if refined else None)
-    return DetectionResult(estimate=chosen, confidence=confidence, views=views, refined=refined, log=tuple(log))
+    chosen, first = best
+    log.append(f"kept: score {chosen.observation.score:.3f} frontality {chosen.frontality:.3f} after {views} views")
+    positions, normals, spread, used = view_consensus(observer, chosen, surface, canonical, size,
+                                                      angle_degrees=jitter_degrees)
+    views += used
+    if used:
+        log.append(f"consensus of {used + 1} views: median spread {100 * float(np.median(spread)):.2f}% of face size")
+    confidence = point_confidence(chosen, spread if used else None)
+    return DetectionResult(estimate=chosen, positions=positions, normals=normals, spread=spread,
+                           confidence=confidence, views=views, refined=first is not None, log=tuple(log))
 
 
-def point_confidence(estimate: ViewEstimate, other: ViewEstimate | None = None,
-                     agreement_scale: float = 0.04) -> np.ndarray:
+def view_consensus(observer: Observer, estimate: ViewEstimate, surface, canonical, size: int, *,
+                   angle_degrees: float = 10.0):
+    """Re-observe a kept view turned by ``angle_degrees`` left, right, up and down, and merge.
+
+    The detector's points move a little from view to view; the per-coordinate median of the
+    views where a point is visible (the kept view always counts) averages that noise out,
+    snapped back onto the surface. Views that find no face, or a face whose points jump by
+    more than 10% of the face size, are left out.
+
+    Returns ((p, 3) positions, (p, 3) normals, (p,) spread as a fraction of the face size,
+    number of extra views rendered). ``angle_degrees = 0`` returns the kept view's own points.
+    """
+    points = [estimate.positions]
+    visible = [np.ones(len(estimate.positions), bool)]
+    used = 0
+    if angle_degrees > 0:
+        view = estimate.observation.view
+        face_size = estimate.face_size
+        for axis in (view.up, view.right):
+            for sign in (1.0, -1.0):
+                turned = _turn_view(view, axis, sign * np.radians(angle_degrees))
+                used += 1
+                observation = observer(turned)
+                if observation is None:
+                    continue
+                other = estimate_view(observation, surface, canonical)
+                jump = np.median(np.linalg.norm(other.positions - estimate.positions, axis=1)) / face_size
+                if jump > 0.1:
+                    continue
+                points.append(other.positions)
+                visible.append(other.visible)
+    stack = np.stack(points)
+    if len(points) == 1:
+        return estimate.positions, estimate.normals, np.zeros(len(estimate.positions)), used
+    masked = np.where(np.stack(visible)[..., None], stack, np.nan)
+    merged = np.nanmedian(masked, axis=0)
+    matches = surface.closest(merged)
+    spread = np.nanmedian(np.linalg.norm(masked - matches.points, axis=2), axis=0) / estimate.face_size
+    return matches.points, matches.normals, spread, used
+
+
+def _turn_view(view: OrthoView, axis, angle: float) -> OrthoView:
+    """The view orbited about its centre by ``angle`` (radians) around ``axis``."""
+    axis = _unit(axis)
+    c, s = np.cos(angle), np.sin(angle)
+
+    def rotate(vector):
+        return vector * c + np.cross(axis, vector) * s + axis * float(axis @ vector) * (1 - c)
+
+    return OrthoView.looking(view.center, rotate(view.forward), rotate(view.up), view.pixel_size,
+                             view.width, view.distance)
+
+
+def refine_estimate(observer: Observer, estimate: ViewEstimate, surface, canonical, size: int, *,
+                    max_turn_degrees: float = 50.0, max_jump: float = 0.08):
+    """Re-observe a detection along its own face normal, zoomed onto the face.
+
+    Returns (kept estimate, the search estimate if the refined one was kept else None,
+    renderings used, log lines). The refined view is rejected when it would turn more than
+    ``max_turn_degrees`` from the search view, finds no face, detects clearly worse, or moves
+    the points by more than ``max_jump`` (median, fraction of face size).
+    """
+    view = refined_view(estimate, size)
+    turn = float(np.degrees(np.arccos(np.clip(view.forward @ estimate.observation.view.forward, -1, 1))))
+    if turn > max_turn_degrees:
+        return estimate, None, 0, [f"  refine: skipped (would turn {turn:.1f} deg)"]
+    observation = observer(view)
+    if observation is None:
+        return estimate, None, 1, ["  refine: no face in the refined view"]
+    second = estimate_view(observation, surface, canonical)
+    jump = float(np.median(np.linalg.norm(second.positions - estimate.positions, axis=1))) / estimate.face_size
+    line = (f"  refine: turned {turn:.1f} deg, score {second.observation.score:.3f} "
+            f"frontality {second.frontality:.3f}, median move {100 * jump:.1f}% of face size")
+    if second.quality >= 0.8 * estimate.quality and jump <= max_jump:
+        return second, estimate, 1, [line]
+    return estimate, None, 1, [line, "  refine: rejected (worse detection or large jump)"]
+
+
+def point_confidence(estimate: ViewEstimate, spread=None, spread_scale: float = 0.03) -> np.ndarray:
     """(p,) float in [0, 1]: how far each detector point can be trusted.
 
     detector score x view frontality x visibility (0.3 when its pixel shows something else)
     x surface facing (the surface normal against the view; grazing points are unreliable)
-    x agreement with a second view (``exp(-(d / (agreement_scale * face size))^2)``), when given.
+    x agreement between views, ``exp(-(spread / spread_scale)^2)``, when ``spread`` is given.
     """
     view = estimate.observation.view
     facing = np.abs(estimate.normals @ view.forward)
     facing = np.clip(facing / 0.4, 0.2, 1.0)
     visibility = np.where(estimate.visible, 1.0, 0.3)
     confidence = estimate.observation.score * np.clip(estimate.frontality, 0.0, 1.0) * visibility * facing
-    if other is not None:
-        moved = np.linalg.norm(estimate.positions - other.positions, axis=1) / estimate.face_size
-        confidence = confidence * np.exp(-(moved / agreement_scale) ** 2)
+    if spread is not None:
+        confidence = confidence * np.exp(-(np.asarray(spread, dtype=np.float64) / spread_scale) ** 2)
     return np.clip(confidence, 0.0, 1.0)
 
 

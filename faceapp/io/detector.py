@@ -167,7 +167,9 @@ def decode_blazeface(regressors: np.ndarray, logits: np.ndarray, min_score: floa
     returns    : scores (k,), boxes (k, 4) as (cx, cy, w, h), keypoints (k, 6, 2), all in [0, 1]
     """
     anchors = blazeface_anchors()
-    scores = 1.0 / (1.0 + np.exp(-np.clip(logits, -100.0, 100.0)))
+    from scipy.special import expit
+
+    scores = expit(np.clip(logits, -100.0, 100.0))
     keep = np.flatnonzero(scores >= min_score)
     keep = keep[np.argsort(-scores[keep])]
     raw = regressors[keep] / _DETECTOR_SIZE
@@ -275,7 +277,9 @@ class FaceLandmarker:
         points = np.empty_like(raw)
         points[:, :2] = raw[:, :2] @ matrix[:, :2].T + matrix[:, 2]
         points[:, 2] = raw[:, 2] * (size / _LANDMARK_SIZE)
-        return points, float(1.0 / (1.0 + np.exp(-logit)))
+        from scipy.special import expit
+
+        return points, float(expit(logit))
 
     # -------------------------------------------------------------- the whole graph
     def __call__(self, image: np.ndarray, min_score: float = _MIN_DETECTION_SCORE,

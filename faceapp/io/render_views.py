@@ -7,8 +7,8 @@ projection. It returns the RGB image and the depth buffer (distance from the vie
 plane along its forward axis, NaN where nothing was drawn), which is all the core needs to
 back-project 2D points onto the surface.
 
-Point clouds are drawn as sphere splats about twice the median point spacing wide, so they
-read as a closed, shaded surface.
+Point clouds are drawn as flat splats about twice the point spacing wide, lit through the
+points' normals (the file's, else PCA estimates), so they read as a closed, shaded surface.
 """
 
 from __future__ import annotations
@@ -31,16 +31,38 @@ def _import_pyvista():
     return pv
 
 
-def median_point_spacing(points: np.ndarray) -> float:
-    """Median distance of each point to its nearest neighbour (on at most 20,000 samples)."""
+def point_spacing(points: np.ndarray, neighbours: int = 8) -> float:
+    """Typical distance between neighbouring points of a cloud: ``sqrt`` of the surface area
+    per point, from the median radius holding ``neighbours`` neighbours (at most 20,000 samples)."""
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, dtype=np.float64)
-    if len(points) < 2:
+    if len(points) <= neighbours:
         return 0.0
     sample = points if len(points) <= 20000 else points[np.random.default_rng(0).choice(len(points), 20000, replace=False)]
-    distance, _ = cKDTree(points).query(sample, k=2)
-    return float(np.median(distance[:, 1]))
+    distance, _ = cKDTree(points).query(sample, k=neighbours + 1)
+    radius = float(np.median(distance[:, -1]))
+    return float(np.sqrt(np.pi * radius ** 2 / neighbours))
+
+
+def _read_buffer(window, depth: bool) -> np.ndarray:
+    """(h, w, c) array of the back buffer just rendered (row 0 at the top), without re-rendering."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter
+
+    grab = vtkWindowToImageFilter()
+    grab.SetInput(window)
+    grab.ReadFrontBufferOff()
+    grab.ShouldRerenderOff()
+    if depth:
+        grab.SetInputBufferTypeToZBuffer()
+    else:
+        grab.SetInputBufferTypeToRGB()
+    grab.Update()
+    output = grab.GetOutput()
+    w, h, _ = output.GetDimensions()
+    array = vtk_to_numpy(output.GetPointData().GetScalars())
+    return array.reshape(h, w, -1)[::-1]
 
 
 class ViewRenderer:
@@ -62,10 +84,13 @@ class ViewRenderer:
             self._plotter.add_light(light)
         self._spacing = 0.0
         if mesh.is_points:
-            self._spacing = median_point_spacing(mesh.vertices)
+            # flat splats lit by the points' own (file or PCA) normals read as a smooth surface
+            self._spacing = point_spacing(mesh.vertices)
             data = pv.PolyData(mesh.vertices)
+            data.point_data["Normals"] = mesh.vertex_normal_estimate
+            data.GetPointData().SetActiveNormals("Normals")
             self._actor = self._plotter.add_mesh(data, color=color, style="points", point_size=4,
-                                                 render_points_as_spheres=True, ambient=_AMBIENT,
+                                                 render_points_as_spheres=False, smooth_shading=True, ambient=_AMBIENT,
                                                  diffuse=0.85, specular=0.05, lighting=True)
         else:
             triangles = mesh.triangles
@@ -91,11 +116,15 @@ class ViewRenderer:
         near, far = view.clip
         camera.clipping_range = (near, far)
         if self._spacing > 0:
-            self._actor.prop.point_size = float(np.clip(2.2 * self._spacing / view.pixel_size, 1.0, 40.0))
-        self._plotter.render()
-        image = np.ascontiguousarray(self._plotter.screenshot(return_img=True)[..., :3])
-        depth = -self._plotter.get_image_depth(fill_value=np.nan, reset_camera_clipping_range=False)
-        return image, np.ascontiguousarray(depth, dtype=np.float64)
+            self._actor.prop.point_size = float(np.clip(2.0 * self._spacing / view.pixel_size, 1.0, 40.0))
+        window = self._plotter.render_window
+        window.Render()
+        image = _read_buffer(window, depth=False)[..., :3].astype(np.uint8)
+        zbuffer = _read_buffer(window, depth=True)[..., 0].astype(np.float64)
+        # orthographic z-buffer in [0, 1] is linear in depth between the clipping planes
+        depth = near + zbuffer * (far - near)
+        depth[zbuffer >= 1.0 - 1e-7] = np.nan
+        return np.ascontiguousarray(image), depth
 
     def close(self) -> None:
         self._plotter.close()

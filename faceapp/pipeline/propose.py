@@ -145,8 +145,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     finally:
         if renderer is not None:
             renderer.close()
-    estimate = detection.estimate
-    raw = map_landmarks(estimate.positions, landmark_map.indices, landmark_map.weights)
+    raw = map_landmarks(detection.positions, landmark_map.indices, landmark_map.weights)
     positions = surface.closest(raw).points
     # a landmark is as trustworthy as the least trusted detector point it is made of
     confidence = np.min(np.where(landmark_map.weights > 0, detection.confidence[landmark_map.indices], 1.0), axis=1)
