@@ -70,7 +70,9 @@ def test_headless_demo_writes_its_report(tmp_path):
     assert result.stdout.strip() == str(report_path)
     report = json.loads(report_path.read_text())
     assert report["format"] == "faceapp-demo-report" and report["version"] == 1
-    assert report["stages"][0]["name"] == "target"
+    assert [stage["name"] for stage in report["stages"]][:2] == ["template", "target"]
+    assert report["template"]["landmarks"] == 44
+    assert report["template"]["coarse_vertices"] < report["template"]["dense_vertices"]
     target = report["target"]
     assert (target["file"], target["kind"], target["vertices"], target["faces"]) == \
         ("demosthenes.obj", "triangles", 8394, 16719)

@@ -40,6 +40,18 @@ class DemoRun:
         return self.out_dir / REPORT_NAME
 
 
+def template_stage(run: DemoRun) -> None:
+    """Load the template face (``results["template"]``) and report its size."""
+    from faceapp.io.template import load_template
+
+    template = load_template()
+    run.results["template"] = template
+    run.report["template"] = {"coarse_vertices": template.coarse.n_vertices,
+                              "dense_vertices": template.dense.n_vertices,
+                              "landmarks": len(template.landmark_names),
+                              "aus": len(template.aus), "shapes": len(template.dense.shape_names)}
+
+
 def target_stage(run: DemoRun) -> None:
     """Load the target and describe it (``results["target"]``, ``report["target"]``)."""
     from faceapp.pipeline.target import load_target, target_summary
@@ -53,6 +65,7 @@ DemoStage = Callable[[DemoRun], None]
 
 # (name, stage) in run order; later parts append theirs.
 DEMO_STAGES: list[tuple[str, DemoStage]] = [
+    ("template", template_stage),
     ("target", target_stage),
 ]
 
