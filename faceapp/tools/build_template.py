@@ -1176,18 +1176,118 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m faceapp.tools.build_template", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=None, help="ICT-FaceKit folder (default: shared data)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: resources/template)")
+    parser.add_argument("--figures", type=Path, default=None, metavar="DIR",
+                        help="also render template.png and landmarks*.png into DIR (e.g. docs)")
+    parser.add_argument("--figures-only", action="store_true", help="only render the figures of the built template in --out")
     args = parser.parse_args(argv)
     data = args.data or faceapp.shared_data_dir() / "ict-facekit"
     out = args.out or faceapp.resources_dir() / "template"
     if not (data / "FaceXModel" / "generic_neutral_mesh.obj").is_file():
         print(f"build_template: no ICT-FaceKit data in {data}", file=sys.stderr)
         return 1
+    if args.figures_only:
+        from faceapp.io.template import load_template
+
+        for path in render_figures(load_template(out), args.figures or Path("docs")):
+            print(f"{path.stat().st_size:>10,d}  {path}")
+        return 0
     result = build(data)
     for path in write_resources(result, out, data):
         print(f"{path.stat().st_size:>10,d}  {path}")
     for level, info in result["metadata"]["levels"].items():
         print(f"{level}: {info['vertices']} vertices, {info['triangles']} triangles, quality {info['quality']}")
+    if args.figures:
+        from faceapp.io.template import _read_template
+
+        for path in render_figures(_read_template(out.resolve()), args.figures):
+            print(f"{path.stat().st_size:>10,d}  {path}")
     return 0
+
+
+
+# ---------------------------------------------------------------------------- figures
+def render_figures(template, folder: Path) -> list[Path]:
+    """Render docs/template.png (both levels, rim and openings) and docs/landmarks*.png (the 44
+    landmarks, numbered, with their names) off-screen with pyvista; returns the written files."""
+    import pyvista as pv
+
+    pv.OFF_SCREEN = True
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def poly(level):
+        faces = np.hstack([np.full((len(level.triangles), 1), 3), level.triangles]).ravel()
+        return pv.PolyData(np.asarray(level.neutral), faces)
+
+    def loop_line(points, closed=True):
+        p = np.asarray(points)
+        if closed:
+            p = np.vstack([p, p[:1]])
+        return pv.lines_from_points(p)
+
+    written = []
+    # both levels with boundary loops and opening sides
+    plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=(2000, 1100), border=False)
+    for column, level in enumerate((template.coarse, template.dense)):
+        plotter.subplot(0, column)
+        plotter.add_mesh(poly(level), color="#e8d3c0", show_edges=True, edge_color="#6b5b4e", line_width=0.6,
+                         smooth_shading=False)
+        plotter.add_mesh(loop_line(level.neutral[level.rim]), color="#1f5fbf", line_width=5)
+        for name, side in level.opening_sides.items():
+            colour = "#d62728" if name.endswith("upper") else "#2ca02c"
+            plotter.add_mesh(loop_line(level.neutral[side], closed=False), color=colour, line_width=5)
+        plotter.add_text(f"{level.name}: {level.n_vertices} vertices, {len(level.triangles)} triangles\n"
+                         "blue rim, red upper lids/lip, green lower", font_size=12)
+        plotter.view_xy()
+        plotter.camera.zoom(1.35)
+    path = folder / "template.png"
+    plotter.screenshot(str(path))
+    plotter.close()
+    written.append(path)
+
+    positions = template.coarse.landmark_positions()
+    labels = [str(i) for i in range(len(positions))]
+    legend = "\n".join(f"{i:>2} {name}" for i, name in enumerate(template.landmark_names))
+    plotter = pv.Plotter(off_screen=True, window_size=(1600, 1400))
+    plotter.add_mesh(poly(template.coarse), color="#e8d3c0", show_edges=True, edge_color="#b8a89a", line_width=0.4)
+    plotter.add_point_labels(positions + np.array([0, 0, 0.05]), labels, point_size=12, font_size=16,
+                             point_color="#d62728", text_color="black", shape_opacity=0.6,
+                             render_points_as_spheres=True, always_visible=True)
+    plotter.add_text(legend, position="upper_right", font_size=9)
+    plotter.add_text("44 template landmarks (subject's left = _L = image right)", position="upper_left", font_size=12)
+    plotter.view_xy()
+    plotter.camera.zoom(1.25)
+    plotter.camera.position = tuple(np.array(plotter.camera.position) + np.array([2.5, 0, 0]))
+    plotter.camera.focal_point = tuple(np.array(plotter.camera.focal_point) + np.array([2.5, 0, 0]))
+    path = folder / "landmarks.png"
+    plotter.screenshot(str(path))
+    plotter.close()
+    written.append(path)
+
+    # close-ups of the eyes, nose and mouth with names
+    regions = {"eyes": ("eyes", "brows"), "nose": ("nose_bridge", "nose_base"), "mouth": ("lips", "chin")}
+    plotter = pv.Plotter(off_screen=True, shape=(1, 3), window_size=(2400, 900), border=False)
+    for column, (title, keep) in enumerate(regions.items()):
+        plotter.subplot(0, column)
+        chosen = [i for i, region in enumerate(template.landmark_regions) if region in keep]
+        plotter.add_mesh(poly(template.coarse), color="#e8d3c0", show_edges=True, edge_color="#b8a89a", line_width=0.4)
+        for side in template.coarse.opening_sides.values():
+            plotter.add_mesh(loop_line(template.coarse.neutral[side], closed=False), color="#1f5fbf", line_width=3)
+        plotter.add_point_labels(positions[chosen] + np.array([0, 0, 0.05]), [template.landmark_names[i] for i in chosen],
+                                 point_size=10, font_size=11, point_color="#d62728", shape_opacity=0.5,
+                                 render_points_as_spheres=True, always_visible=True)
+        centre = positions[chosen].mean(axis=0)
+        extent = np.ptp(positions[chosen], axis=0)[:2].max()
+        plotter.camera.focal_point = tuple(centre)
+        plotter.camera.position = tuple(centre + np.array([0, 0, 40.0]))
+        plotter.camera.up = (0, 1, 0)
+        plotter.camera.view_angle = float(np.degrees(2 * np.arctan(0.8 * extent / 40.0)))
+        plotter.add_text(title, font_size=12)
+    path = folder / "landmarks_detail.png"
+    plotter.screenshot(str(path))
+    plotter.close()
+    written.append(path)
+    return written
 
 
 if __name__ == "__main__":

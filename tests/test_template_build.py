@@ -1,0 +1,81 @@
+"""The committed template resources are exactly what the build script makes from the shared data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import faceapp
+from faceapp.tools import build_template
+
+COMMITTED = faceapp.resources_dir() / "template"
+DATA = faceapp.shared_data_dir() / "ict-facekit"
+
+
+def assert_json_close(built, committed, where="") -> None:
+    """Equal JSON documents, numbers equal to float32 precision."""
+    if isinstance(committed, dict):
+        assert isinstance(built, dict) and set(built) == set(committed), where
+        for key in committed:
+            assert_json_close(built[key], committed[key], f"{where}.{key}")
+    elif isinstance(committed, list):
+        assert isinstance(built, list) and len(built) == len(committed), where
+        for i, (a, b) in enumerate(zip(built, committed)):
+            assert_json_close(a, b, f"{where}[{i}]")
+    elif isinstance(committed, float) and not isinstance(committed, bool):
+        assert built == pytest.approx(committed, rel=1e-5, abs=1e-6), where
+    else:
+        assert built == committed, where
+
+
+@pytest.mark.slow
+def test_rebuild_matches_committed_resources(tmp_path):
+    result = build_template.build(DATA)
+    build_template.write_resources(result, tmp_path, DATA)
+    with np.load(tmp_path / "template.npz") as built, np.load(COMMITTED / "template.npz") as committed:
+        assert set(built.files) == set(committed.files)
+        for name in committed.files:
+            a, b = built[name], committed[name]
+            assert a.shape == b.shape and a.dtype == b.dtype, name
+            if np.issubdtype(b.dtype, np.integer):
+                assert np.array_equal(a, b), name
+            else:
+                assert np.allclose(a, b, rtol=1e-6, atol=1e-6), name
+    for name in ("template.json", "landmarks.json", "aus.json"):
+        assert_json_close(json.loads((tmp_path / name).read_text()), json.loads((COMMITTED / name).read_text()), name)
+    for name in ("LICENSE-ICT-FaceKit.txt", "README.md"):
+        assert (tmp_path / name).read_text() == (COMMITTED / name).read_text()
+    assert (COMMITTED / "LICENSE-ICT-FaceKit.txt").read_text() == (DATA / "LICENSE").read_text()
+    for name in ("neutral_coarse.obj", "neutral_dense.obj"):
+        assert (tmp_path / name).read_text() == (COMMITTED / name).read_text()
+
+
+def test_resources_stay_small():
+    total = sum(p.stat().st_size for p in COMMITTED.iterdir())
+    assert total < 10 * 1024 * 1024
+
+
+def test_loop_ordering_helpers_on_a_small_mesh():
+    """ordered_boundary_loops / loop_sides on a square ring (an annulus with one hole)."""
+    # 4x4 grid of vertices with the centre cell removed: outer loop of 12, inner loop of 4
+    xs, ys = np.meshgrid(np.arange(4.0), np.arange(4.0))
+    vertices = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(16)])
+    triangles = []
+    for j in range(3):
+        for i in range(3):
+            if (i, j) == (1, 1):
+                continue
+            a, b, c, d = j * 4 + i, j * 4 + i + 1, (j + 1) * 4 + i + 1, (j + 1) * 4 + i
+            triangles += [[a, b, c], [a, c, d]]
+    loops = build_template.ordered_boundary_loops(np.array(triangles))
+    assert sorted(len(loop) for loop in loops) == [4, 12]
+    inner = next(loop for loop in loops if len(loop) == 4)
+    assert set(inner.tolist()) == {5, 6, 9, 10}
+    # a hole runs clockwise seen from +Z (normals point to +Z)
+    p = vertices[inner][:, :2]
+    area = 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+    assert area < 0
+    upper, lower = build_template.loop_sides(vertices + np.array([[0.01 * k, 0.0, 0.0] for k in range(16)]), inner)
+    assert vertices[upper[1:-1], 1].mean() >= vertices[lower[1:-1], 1].mean()
