@@ -1,8 +1,10 @@
 """``faceapp info TARGET [--json]`` and ``faceapp info --template [--json]``.
 
 ``--template`` describes the shipped template face (counts, neutral mesh files, the 44
-landmarks, the AU table, the source shapes). ``TARGET`` describes a mesh or point cloud file
-(filled in by the mesh I/O part).
+landmarks, the AU table, the source shapes). ``TARGET`` describes a mesh or point cloud file:
+kind (triangles/quads/polygons/points), counts, parts, holes, bounding box and size, which
+attributes it has, the reader's warnings and the likely up/forward axes
+(:func:`faceapp.core.orientation.estimate_orientation`).
 """
 
 from __future__ import annotations
@@ -52,5 +54,63 @@ def run(args) -> int:
     if args.target is None:
         print("faceapp info: give a TARGET file or --template", file=sys.stderr)
         return 2
-    print("faceapp info: describing target files is not available yet", file=sys.stderr)
-    return 1
+    summary = describe_target(args.target)
+    if args.json:
+        import json
+
+        print(json.dumps(summary, indent=1))
+    else:
+        _print_target(summary)
+    return 0
+
+
+def describe_target(path) -> dict:
+    """What ``faceapp info TARGET --json`` prints: the pipeline's target summary plus
+    attributes, size and the likely orientation."""
+    import numpy as np
+
+    from faceapp.core.orientation import estimate_orientation
+    from faceapp.pipeline.target import load_target, target_summary
+
+    target = load_target(path)
+    mesh = target.mesh
+    summary = target_summary(target)
+    summary["size"] = [float(x) for x in (mesh.bounds[1] - mesh.bounds[0])]
+    summary["uvs"] = mesh.face_uvs is not None and bool(np.any(mesh.face_uvs >= 0))
+    summary["colors"] = mesh.colors is not None
+    summary["normals"] = mesh.vertex_normals is not None or mesh.face_normals is not None
+    summary["texture"] = mesh.texture_path
+    try:
+        orientation = estimate_orientation(mesh.vertices, None if mesh.is_points else mesh.triangles)
+        summary["orientation"] = orientation.as_dict()
+    except ValueError as error:  # too few points, no surface near a symmetry plane
+        summary["orientation"] = None
+        summary["warnings"] = list(summary["warnings"]) + [f"orientation not estimated: {error}"]
+    return summary
+
+
+def _vector(values) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in values) + ")"
+
+
+def _print_target(summary: dict) -> None:
+    print(f"{summary['file']}: {str(summary['format']).upper()}, {summary['kind']}")
+    if summary["kind"] == "points":
+        print(f"  {summary['vertices']} points")
+    else:
+        print(f"  {summary['vertices']} vertices, {summary['faces']} faces ({summary['triangles']} triangles), "
+              f"{summary['parts']} part(s), {summary['holes']} hole(s)")
+    bounds = summary["bounds"]
+    size = " x ".join(f"{v:.4g}" for v in summary["size"])
+    print(f"  bounding box {_vector(bounds['min'])} .. {_vector(bounds['max'])}, size {size} "
+          f"(diagonal {summary['diagonal']:.4g})")
+    print("  attributes: " + ", ".join(f"{name} {'yes' if summary[key] else 'no'}"
+                                       for name, key in (("UVs", "uvs"), ("colours", "colors"), ("normals", "normals"))))
+    if summary.get("texture"):
+        print(f"  texture: {summary['texture']}")
+    orientation = summary.get("orientation")
+    if orientation:
+        print(f"  likely up {orientation['up']} (confidence {orientation['up_confidence']:.2f}), "
+              f"forward {orientation['forward']} (confidence {orientation['forward_confidence']:.2f})")
+    for warning in summary["warnings"]:
+        print(f"  warning: {warning}")
