@@ -11,7 +11,9 @@ What the file holds:
 * one morph target per shape (POSITION deltas, optionally NORMAL deltas), named in
   ``mesh.extras.targetNames`` (the convention Blender, three.js and Babylon.js read), default
   weights 0. A target whose deltas are mostly zero (an AU moves only part of a head) is stored
-  as a *sparse* accessor: only the moving vertices' indices and deltas are written;
+  as a *sparse* accessor: only the moving vertices' indices and deltas are written, over one
+  all-zero base bufferView shared by every sparse target (the spec allows omitting the base,
+  but several readers, VTK's among them, then read uninitialised memory);
 * one animation per clip, named after it, driving the node's morph ``weights`` with one
   keyframe per frame (times ``i / fps``) and LINEAR interpolation, which reproduces the
   sampled weights exactly at every frame time.
@@ -122,6 +124,7 @@ class _Buffer:
         self.size = 0
         self.buffer_views: list[dict] = []
         self.accessors: list[dict] = []
+        self._zero_views: dict[int, int] = {}
 
     def view(self, data: bytes, target: int | None = None) -> int:
         padding = -self.size % 4
@@ -152,9 +155,18 @@ class _Buffer:
 
     def sparse_accessor(self, count: int, indices: np.ndarray, values: np.ndarray,
                         bounds: tuple[list, list], name: str | None = None) -> int:
-        """A VEC3 float accessor of ``count`` zeros but ``values`` (s, 3) at ``indices`` (s,)."""
+        """A VEC3 float accessor of ``count`` zeros but ``values`` (s, 3) at ``indices`` (s,).
+
+        The zeros are one bufferView shared by every sparse accessor of that count.
+        """
         index_array = indices.astype(np.uint16 if count <= 65535 else np.uint32)
-        accessor = {"componentType": _FLOAT, "count": int(count), "type": "VEC3",
+        if count not in self._zero_views:
+            # one shared all-zero base: spec-wise the bufferView may be omitted (zeros), but
+            # several consumers (VTK's reader among them) then read uninitialised memory
+            self._zero_views[count] = self.view(bytes(12 * count), _ARRAY_BUFFER)
+            self.buffer_views[-1]["byteStride"] = 12  # required for a view shared by vertex accessors
+        accessor = {"bufferView": self._zero_views[count], "byteOffset": 0,
+                    "componentType": _FLOAT, "count": int(count), "type": "VEC3",
                     "min": bounds[0], "max": bounds[1],
                     "sparse": {"count": int(len(indices)),
                                "indices": {"bufferView": self.view(index_array.tobytes()),

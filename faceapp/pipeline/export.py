@@ -56,7 +56,12 @@ def au_combinations(template=None) -> dict[str, dict[str, float]]:
 
 def clip_shape_weights(clip: Clip, shape_names: Sequence[str],
                        combinations: Mapping[str, Mapping[str, float]] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(times (f,), shape weights (f, k)) of a clip: its AU curves sampled and mapped to the shapes."""
+    """(times (f,), shape weights (f, k)) of a clip: its AU curves sampled and mapped to the shapes.
+
+    ``combinations`` defaults to the shipped template's AU table when a key is not a shape name.
+    """
+    if combinations is None and _needs_shape_mapping(clip.keys, shape_names):
+        combinations = au_combinations()
     times, au_weights = clip.sample()
     matrix = shape_weight_matrix(clip.keys, shape_names, combinations)
     return times, au_weights @ matrix

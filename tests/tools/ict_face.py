@@ -61,3 +61,16 @@ def ict_face(shapes: tuple[str, ...] = DEFAULT_SHAPES, narrow: bool = False):
     deltas = np.stack([read_positions(model_dir() / f"{name}.obj")[:n_vertices] - mesh.vertices
                        for name in shapes])
     return mesh, tuple(shapes), deltas
+
+
+@functools.lru_cache(maxsize=2)
+def emotion_case(narrow: bool = False):
+    """(target Mesh, shape names, deltas, clips): the ICT face with every shape the six presets use."""
+    from faceapp.io.emotions import load_emotions
+    from faceapp.pipeline.export import au_combinations
+
+    clips = load_emotions()
+    combinations = au_combinations()
+    shapes = tuple(sorted({s for clip in clips.values() for key in clip.keys for s in combinations[key]}))
+    mesh, names, deltas = ict_face(shapes, narrow)
+    return mesh, names, deltas, clips
