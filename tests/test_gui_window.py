@@ -233,3 +233,27 @@ def test_without_template_resources_the_window_says_so_and_still_opens_files(qtb
         win.close()
     finally:
         main_window_module.template_face.cache_clear()
+
+
+def test_keys_in_the_viewport_are_the_windows(window, qtbot):
+    """F and W are the window's actions; VTK's and pyvista's one-letter keys are off."""
+    with qtbot.waitActive(window):
+        window.activateWindow()
+    window.viewport.setFocus()
+    actor = window.viewport.actors["template"]
+    camera = window.viewport.camera
+    for key in (Qt.Key.Key_3, Qt.Key.Key_E, Qt.Key.Key_Q, Qt.Key.Key_S, Qt.Key.Key_P, Qt.Key.Key_Up):
+        qtbot.keyClick(window.viewport, key)
+    assert not window.viewport.render_window.GetStereoRender()
+    assert not window.viewport._closed and window.isVisible()
+    assert actor.prop.style.lower() == "surface"
+
+    qtbot.keyClick(window.viewport, Qt.Key.Key_W)
+    assert window.wireframe_action.isChecked() and actor.prop.style.lower() == "wireframe"
+    qtbot.keyClick(window.viewport, Qt.Key.Key_W)
+    assert actor.prop.style.lower() == "surface"
+
+    camera.zoom(3.0)
+    zoomed = camera.position
+    qtbot.keyClick(window.viewport, Qt.Key.Key_F)
+    assert np.linalg.norm(np.subtract(camera.position, zoomed)) > 0, "F did not reset the camera"

@@ -92,6 +92,11 @@ class MainWindow(QMainWindow):
 
         self.viewport = QtInteractor(self)
         self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
+        # The keyboard belongs to the window's actions (F, W, later Space and the arrows):
+        # drop VTK's one-letter interactor keys (3 = stereo, e = exit, p = pick...) and
+        # pyvista's defaults (q, v, b, Up/Down...).
+        self.viewport.iren.clear_key_event_callbacks()
+        self.viewport.iren.interactor.RemoveObservers("CharEvent")
         self.setCentralWidget(self.viewport)
 
         self._build_actions()
@@ -117,6 +122,9 @@ class MainWindow(QMainWindow):
                                             statusTip="Show the template face instead of the target")
         self.show_template_action.setEnabled(False)
         self.show_template_action.toggled.connect(self._on_show_template)
+        self.wireframe_action = QAction("&Wireframe", self, checkable=True, shortcut=QKeySequence("W"),
+                                        statusTip="Draw the mesh's edges instead of its shaded surface")
+        self.wireframe_action.toggled.connect(self._apply_style)
         self.about_action = QAction("&About faceapp", self)
         self.about_action.triggered.connect(self.show_about)
 
@@ -130,6 +138,7 @@ class MainWindow(QMainWindow):
         self.view_menu = menu_bar.addMenu("&View")
         self.view_menu.addAction(self.reset_camera_action)
         self.view_menu.addAction(self.show_template_action)
+        self.view_menu.addAction(self.wireframe_action)
         self.view_menu.addSeparator()
         help_menu = menu_bar.addMenu("&Help")
         help_menu.addAction(self.about_action)
@@ -251,6 +260,7 @@ class MainWindow(QMainWindow):
         else:
             add_mesh_actor(self.viewport, self.template, "template", color=TEMPLATE_COLOR)
             self.mesh_label.setText(f"template: {self.template.n_vertices:,} vertices")
+        self._apply_style()
         self.reset_camera()
 
     def show_target(self) -> None:
@@ -262,6 +272,7 @@ class MainWindow(QMainWindow):
         mesh = self.target.mesh
         self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, "
                                 f"{mesh.n_faces:,} faces")
+        self._apply_style()
         self.reset_camera()
 
     def shown_mesh(self) -> Mesh | None:
@@ -275,6 +286,15 @@ class MainWindow(QMainWindow):
         mesh = self.shown_mesh()
         if mesh is not None and mesh.n_vertices:
             frame_camera(self.viewport, mesh.bounds)
+        self.viewport.render()
+
+    def _apply_style(self, *_args) -> None:
+        """Surface or wireframe for the shown meshes (View > Wireframe); points stay points."""
+        style = "wireframe" if self.wireframe_action.isChecked() else "surface"
+        for name in ("template", "target"):
+            actor = self.viewport.actors.get(name)
+            if actor is not None and actor.prop.style.lower() != "points":
+                actor.prop.style = style
         self.viewport.render()
 
     def _on_show_template(self, checked: bool) -> None:
