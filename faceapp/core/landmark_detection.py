@@ -208,14 +208,15 @@ def pose_axes(pose) -> tuple[np.ndarray, np.ndarray]:
 def frame_target(vertices) -> tuple[np.ndarray, float, float]:
     """(center (3,), radius, framing radius) of a target for whole-object views.
 
-    The radius holds every vertex (the camera stays outside it); the framing radius the
-    99th percentile of distances, so a few stray points do not shrink the object to a dot.
+    The centre is the middle of the 0.5-99.5 percentile box; the radius holds every vertex
+    (the camera stays outside it); the framing radius is the 99th percentile of distances,
+    so a few stray points (outliers of a scan) neither move nor shrink the object.
     """
     v = as_points(vertices, "vertices")
     finite = v[np.isfinite(v).all(axis=1)]
     if len(finite) == 0:
         raise ValueError("the target has no finite vertices")
-    center = 0.5 * (finite.min(axis=0) + finite.max(axis=0))
+    center = 0.5 * (np.percentile(finite, 0.5, axis=0) + np.percentile(finite, 99.5, axis=0))
     distance = np.linalg.norm(finite - center, axis=1)
     radius = float(distance.max())
     if radius <= 0:

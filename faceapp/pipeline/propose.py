@@ -27,6 +27,7 @@ from faceapp.core.landmark_detection import (DetectionResult, NoFaceFoundError, 
 from faceapp.core.mesh import Mesh
 
 SOURCE_DETECTOR = "detector"
+CHECK_BELOW = 0.5
 DEFAULT_SIZE = 320
 
 __all__ = ["LandmarkProposal", "NoFaceFoundError", "detector_observer", "landmark_map_for_template",
@@ -53,6 +54,19 @@ class LandmarkProposal:
     detection: DetectionResult
     seconds: float
     report: tuple[str, ...] = field(default=())
+
+    def landmark_set(self):
+        """The proposal as a :class:`faceapp.core.landmarks.LandmarkSet` (what the landmark file stores)."""
+        from faceapp.core.landmarks import LandmarkSet
+
+        return LandmarkSet(names=self.names, positions=self.positions,
+                           confidence=np.round(self.confidence, 4), sources=self.sources,
+                           extras={"proposal": self.extras()})
+
+    @property
+    def flagged(self) -> tuple[str, ...]:
+        """Names of the landmarks to check (confidence below 0.5)."""
+        return tuple(n for n, c in zip(self.names, self.confidence) if c < CHECK_BELOW)
 
     def extras(self) -> dict:
         """Provenance for the landmark file's ``extras`` (JSON-ready)."""

@@ -1,0 +1,54 @@
+"""``faceapp landmarks TARGET --out LM.json``: propose all 44 landmarks automatically.
+
+Renders the target off-screen from candidate views, runs MediaPipe's face detector and Face
+Mesh model, keeps the most frontal confident view and back-projects the points onto the
+surface (:mod:`faceapp.pipeline.propose`). Every landmark gets a ``confidence`` in [0, 1]
+(below 0.5: check it) and ``source`` "detector" in the standard landmark file. Works on any
+mesh or point cloud faceapp reads, in any units and orientation. When no view shows a
+confident face the command fails with a one-line reason (the geometric fallback of issue 7
+is not built yet) and writes nothing.
+"""
+
+from __future__ import annotations
+
+NAME = "landmarks"
+HELP = "propose the 44 landmarks of a target automatically (face detector on rendered views)"
+ORDER = 30
+
+
+def configure(parser) -> None:
+    parser.add_argument("target", metavar="TARGET", help="mesh or point cloud file")
+    parser.add_argument("--out", "-o", required=True, metavar="LM.json", help="landmark file to write")
+    parser.add_argument("--size", type=int, default=320, metavar="PX",
+                        help="rendering size in pixels (default 320)")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
+    parser.add_argument("--verbose", "-v", action="store_true", help="also print the view search log")
+
+
+def run(args) -> int:
+    import json
+    import sys
+
+    from faceapp.io.landmarks import write_landmarks
+    from faceapp.pipeline.propose import propose_landmarks
+    from faceapp.pipeline.target import load_target
+
+    if not 128 <= args.size <= 2048:
+        print("faceapp landmarks: --size must be between 128 and 2048", file=sys.stderr)
+        return 2
+    target = load_target(args.target)
+    proposal = propose_landmarks(target.mesh, size=args.size)
+    path = write_landmarks(args.out, proposal.landmark_set())
+    flagged = proposal.flagged
+    if args.json:
+        print(json.dumps({"out": str(path), "landmarks": len(proposal.names), "flagged": list(flagged),
+                          "seconds": round(proposal.seconds, 3), **proposal.extras()}, indent=1))
+        return 0
+    print(f"{path}: {len(proposal.names)} landmarks from the detector in {proposal.seconds:.1f} s "
+          f"({proposal.detection.views} views, face score {proposal.detection.estimate.observation.score:.2f})")
+    if flagged:
+        print(f"check {len(flagged)} with confidence < 0.5: {', '.join(flagged)}")
+    if args.verbose:
+        for line in proposal.report:
+            print(line)
+    return 0
