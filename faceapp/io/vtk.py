@@ -22,7 +22,7 @@ from faceapp.io.validation import as_indices, build_mesh, offsets_from_sizes, pa
 
 _TYPES = {"bit": None, "unsigned_char": "u1", "char": "i1", "unsigned_short": ">u2", "short": ">i2",
           "unsigned_int": ">u4", "int": ">i4", "unsigned_long": ">u8", "long": ">i8", "float": ">f4",
-          "double": ">f8", "vtktypeint64": ">i8", "vtktypeuint64": ">u8", "vtkidtype": ">i8",
+          "double": ">f8", "vtktypeint64": ">i8", "vtktypeuint64": ">u8", "vtkidtype": ">i4",
           "vtktypeint32": ">i4", "vtktypeuint32": ">u4", "vtktypeint8": "i1", "vtktypeuint8": "u1"}
 _CELL_SECTIONS = ("VERTICES", "LINES", "POLYGONS", "TRIANGLE_STRIPS", "CELLS")
 _ATTRIBUTE_SECTIONS = ("SCALARS", "COLOR_SCALARS", "LOOKUP_TABLE", "VECTORS", "NORMALS",
