@@ -159,7 +159,6 @@ class _Buffer:
 
         The zeros are one bufferView shared by every sparse accessor of that count.
         """
-        index_array = indices.astype(np.uint16 if count <= 65535 else np.uint32)
         if count not in self._zero_views:
             # one shared all-zero base: spec-wise the bufferView may be omitted (zeros), but
             # several consumers (VTK's reader among them) then read uninitialised memory
@@ -167,11 +166,13 @@ class _Buffer:
             self.buffer_views[-1]["byteStride"] = 12  # required for a view shared by vertex accessors
         accessor = {"bufferView": self._zero_views[count], "byteOffset": 0,
                     "componentType": _FLOAT, "count": int(count), "type": "VEC3",
-                    "min": bounds[0], "max": bounds[1],
-                    "sparse": {"count": int(len(indices)),
-                               "indices": {"bufferView": self.view(index_array.tobytes()),
-                                           "componentType": _component_type(index_array.dtype)},
-                               "values": {"bufferView": self.view(np.ascontiguousarray(values, np.float32).tobytes())}}}
+                    "min": bounds[0], "max": bounds[1]}
+        if len(indices):  # a target that moves nothing is just the zero view (sparse count must be >= 1)
+            index_array = indices.astype(np.uint16 if count <= 65535 else np.uint32)
+            accessor["sparse"] = {"count": int(len(indices)),
+                                  "indices": {"bufferView": self.view(index_array.tobytes()),
+                                              "componentType": _component_type(index_array.dtype)},
+                                  "values": {"bufferView": self.view(np.ascontiguousarray(values, np.float32).tobytes())}}
         if name:
             accessor["name"] = name
         self.accessors.append(accessor)

@@ -35,6 +35,14 @@ def read_positions(path) -> np.ndarray:
     return np.array(" ".join(rows).split(), dtype=np.float64).reshape(-1, 3)
 
 
+@functools.lru_cache(maxsize=64)
+def shape_positions(name: str) -> np.ndarray:
+    """(26719, 3) float: the vertices of one ICT expression shape (read once per test run)."""
+    positions = read_positions(model_dir() / f"{name}.obj")
+    positions.setflags(write=False)
+    return positions
+
+
 @functools.lru_cache(maxsize=4)
 def ict_neutral() -> Mesh:
     from faceapp.io.obj import parse_obj
@@ -58,8 +66,7 @@ def ict_face(shapes: tuple[str, ...] = DEFAULT_SHAPES, narrow: bool = False):
     mesh = Mesh(vertices=full.vertices[:n_vertices], face_vertices=faces.face_vertices,
                 face_offsets=faces.face_offsets, uvs=faces.uvs, face_uvs=faces.face_uvs,
                 face_materials=faces.face_materials, material_names=faces.material_names)
-    deltas = np.stack([read_positions(model_dir() / f"{name}.obj")[:n_vertices] - mesh.vertices
-                       for name in shapes])
+    deltas = np.stack([shape_positions(name)[:n_vertices] - mesh.vertices for name in shapes])
     return mesh, tuple(shapes), deltas
 
 
