@@ -1,0 +1,161 @@
+"""Automatic landmarks end to end: render, detect, back-project, map to the 44 (issue 7).
+
+Truth: the template's landmarks are ICT vertices (``template.landmark_ict_vertices``), so on
+an ICT-topology face (the neutral, or a new identity from the shared identity modes, never
+one the landmark map was fitted on) the true 44 positions are known exactly. Errors are
+fractions of the face size (the diagonal of the true landmarks' bounding box).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from faceapp.core.mesh import Mesh
+
+HEAD_FACES = 11144   # ICT face + head and neck polygons (the skin)
+
+
+@pytest.fixture(scope="module")
+def ict(ict_dir):
+    from faceapp.io.obj import parse_obj
+
+    folder = ict_dir / "FaceXModel"
+    neutral, _ = parse_obj((folder / "generic_neutral_mesh.obj").read_text())
+    modes = [parse_obj((folder / f"identity{k:03d}.obj").read_text())[0].vertices - neutral.vertices
+             for k in (0, 3, 6)]
+    return neutral, np.stack(modes)
+
+
+@pytest.fixture(scope="module")
+def template():
+    from faceapp.io.template import load_template
+
+    return load_template()
+
+
+def _head(neutral: Mesh, vertices) -> Mesh:
+    fo = neutral.face_offsets
+    return Mesh(vertices, neutral.face_vertices[:fo[HEAD_FACES]], fo[:HEAD_FACES + 1])
+
+
+def _errors(positions, truth):
+    size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
+    return np.linalg.norm(positions - truth, axis=1) / size
+
+
+@pytest.fixture(scope="module")
+def new_identity(ict):
+    neutral, modes = ict
+    vertices = neutral.vertices + np.einsum("k,kvd->vd", [1.2, -0.8, 0.9], modes)
+    return _head(neutral, vertices), vertices
+
+
+def test_ict_neutral_landmarks_land_on_the_true_ones(ict, template):
+    from faceapp.pipeline.propose import propose_landmarks
+
+    neutral, _ = ict
+    proposal = propose_landmarks(_head(neutral, neutral.vertices))
+    assert proposal.names == tuple(template.landmark_names)
+    assert set(proposal.sources) == {"detector"}
+    errors = _errors(proposal.positions, neutral.vertices[template.landmark_ict_vertices])
+    # measured: median 0.6%, max 1.2% of the face size
+    assert np.median(errors) < 0.015
+    assert errors.max() < 0.05
+    assert np.all((proposal.confidence >= 0) & (proposal.confidence <= 1))
+
+
+def test_rotated_scaled_identity_gives_the_same_landmarks(new_identity, template):
+    """Units and orientation do not matter: a new face in mm, Z up, turned 30 degrees."""
+    from faceapp.pipeline.propose import propose_landmarks
+
+    head, vertices = new_identity
+    rotation = Rotation.from_euler("xz", [90, 30], degrees=True).as_matrix()
+    moved = head.with_vertices(10.0 * vertices @ rotation.T + [400.0, -250.0, 75.0])
+    truth = moved.vertices[template.landmark_ict_vertices]
+    proposal = propose_landmarks(moved)
+    errors = _errors(proposal.positions, truth)
+    # measured: median 0.5%, max 2.2% of the face size
+    assert np.median(errors) < 0.015
+    assert errors.max() < 0.06
+
+
+def test_landmarks_lie_on_the_surface(new_identity):
+    from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.pipeline.propose import propose_landmarks
+
+    head, _ = new_identity
+    surface = SurfaceIndex.from_mesh(head)
+    proposal = propose_landmarks(head, surface=surface)
+    size = np.linalg.norm(np.ptp(proposal.positions, axis=0))
+    assert surface.distances(proposal.positions).max() < 1e-6 * size
+    # and so do all 468 detector points they come from
+    assert surface.distances(proposal.detection.positions).max() < 1e-6 * size
+
+
+@pytest.mark.slow
+def test_point_cloud_of_a_face(new_identity, template):
+    """A noisy point cloud of the head (no faces at all): splat rendering, snapping to points."""
+    from faceapp.pipeline.propose import propose_landmarks
+
+    head, vertices = new_identity
+    rng = np.random.default_rng(5)
+    tris = head.vertices[head.triangles]
+    area = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    which = rng.choice(len(tris), 40_000, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(len(which))), rng.random(len(which))
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    truth = vertices[template.landmark_ict_vertices]
+    size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
+    points = np.einsum("mk,mkd->md", bary, tris[which]) + rng.normal(0, 0.002 * size, (len(which), 3))
+    cloud = Mesh.points(points)
+    proposal = propose_landmarks(cloud)
+    errors = _errors(proposal.positions, truth)
+    # measured: median 1.8%, max 5.7% of the face size
+    assert np.median(errors) < 0.03
+    assert errors.max() < 0.10
+    # every landmark is one of the cloud's points
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(points).query(proposal.positions)[0].max() == 0.0
+
+
+def test_cli_writes_a_valid_landmark_file(tmp_path, target_file, template):
+    from faceapp.cli.main import main
+    from faceapp.io.landmarks import read_landmarks
+
+    out = tmp_path / "walt.json"
+    assert main(["landmarks", str(target_file("walt-head")), "--out", str(out)]) == 0
+    landmarks = read_landmarks(out, known_names=template.landmark_names)
+    assert landmarks.names == tuple(template.landmark_names)
+    assert landmarks.sources == ("detector",) * 44
+    assert landmarks.confidence is not None and np.all((landmarks.confidence >= 0) & (landmarks.confidence <= 1))
+    document = json.loads(out.read_text())
+    assert document["proposal"]["method"] == "mediapipe-face-mesh-views"
+    # on the target's surface, in its own units
+    from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.io.meshes import load_mesh
+
+    mesh = load_mesh(target_file("walt-head")).mesh
+    size = np.linalg.norm(np.ptp(landmarks.positions, axis=0))
+    assert SurfaceIndex.from_mesh(mesh).distances(landmarks.positions).max() < 1e-6 * size
+
+
+def test_cli_fails_cleanly_without_a_face(tmp_path, capsys):
+    import trimesh
+
+    from faceapp.cli.main import main
+    from faceapp.io.meshes import save_mesh
+
+    sphere = trimesh.creation.icosphere(3)
+    path = tmp_path / "ball.obj"
+    save_mesh(Mesh.from_triangles(sphere.vertices, sphere.faces), path)
+    out = tmp_path / "ball.json"
+    assert main(["landmarks", str(path), "--out", str(out)]) == 1
+    message = capsys.readouterr().err.strip()
+    assert message.startswith("faceapp: error:") and "no confident face" in message
+    assert "\n" not in message
+    assert not out.exists()
