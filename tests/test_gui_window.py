@@ -257,3 +257,24 @@ def test_keys_in_the_viewport_are_the_windows(window, qtbot):
     zoomed = camera.position
     qtbot.keyClick(window.viewport, Qt.Key.Key_F)
     assert np.linalg.norm(np.subtract(camera.position, zoomed)) > 0, "F did not reset the camera"
+
+
+def test_the_target_is_framed_from_the_front_once_its_orientation_is_known(window, qtbot, target_file):
+    """old-man-max faces -Z with +Y up: after the background estimate, the camera looks at
+    its face (from the -Z side) with +Y up; the window stays responsive meanwhile."""
+    assert window.open_file(target_file("old-man-max"))
+    assert window.target_axes is None and window.busy_bar.isVisible()
+    qtbot.waitUntil(lambda: window.target_axes is not None, timeout=60000)
+    assert window.target_axes == ("+Y", "-Z")
+    assert window.target_labels["facing"].text() == "-Z, up +Y"
+    qtbot.waitUntil(lambda: not window.busy_bar.isVisible(), timeout=5000)
+    camera = window.viewport.camera
+    direction = np.subtract(camera.position, camera.focal_point)
+    direction /= np.linalg.norm(direction)
+    assert direction @ [0.0, 0.0, -1.0] > 0.99
+    assert np.asarray(camera.up) @ [0.0, 1.0, 0.0] > 0.99
+    # F keeps that view
+    camera.azimuth = 60
+    window.reset_camera()
+    direction = np.subtract(camera.position, camera.focal_point)
+    assert direction @ [0.0, 0.0, -1.0] / np.linalg.norm(direction) > 0.99

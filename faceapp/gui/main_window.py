@@ -21,8 +21,9 @@ from PySide6.QtCore import QSettings, Qt, QTimer
 from PySide6.QtGui import QAction, QIcon, QKeySequence
 from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QFormLayout, QLabel,
                                QListWidget, QListWidgetItem, QMainWindow, QMessageBox,
-                               QPushButton, QStackedWidget, QVBoxLayout, QWidget)
+                               QProgressBar, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
 from pyvistaqt import QtInteractor
+from superqt.utils import create_worker
 
 import faceapp
 from faceapp.core.mesh import Mesh
@@ -33,6 +34,8 @@ from faceapp.gui.viewport import (BACKGROUND_BOTTOM, BACKGROUND_TOP, SKIN_COLOR,
 MESH_FILE_FILTER = ("Meshes and point clouds (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp);;"
                     "All files (*)")
 MAX_RECENT_FILES = 8
+AXIS_VECTORS = {"+X": (1.0, 0.0, 0.0), "-X": (-1.0, 0.0, 0.0), "+Y": (0.0, 1.0, 0.0),
+                "-Y": (0.0, -1.0, 0.0), "+Z": (0.0, 0.0, 1.0), "-Z": (0.0, 0.0, -1.0)}
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ class MainWindow(QMainWindow):
         if path is not None:
             self.setWindowIcon(QIcon(str(path)))
         self.target = None  # faceapp.pipeline.target.Target once a file is open
+        self.target_axes = None  # (up, forward) signed axis names of the target, once estimated
+        self._orientation_worker = None
+        self._closed = False
         self.template = template_face()
 
         self.viewport = QtInteractor(self)
@@ -183,7 +189,7 @@ class MainWindow(QMainWindow):
         form = QFormLayout()
         for key, label in (("file", "File"), ("kind", "Kind"), ("vertices", "Vertices"),
                            ("faces", "Faces"), ("parts", "Parts"), ("holes", "Holes"),
-                           ("size", "Size")):
+                           ("size", "Size"), ("facing", "Facing")):
             value = QLabel("-")
             value.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
             self.target_labels[key] = value
@@ -208,7 +214,12 @@ class MainWindow(QMainWindow):
         self.view_menu.addAction(self.timeline_dock.toggleViewAction())
 
     def _build_status_bar(self) -> None:
+        self.busy_bar = QProgressBar()
+        self.busy_bar.setRange(0, 0)  # busy indicator while a background job runs
+        self.busy_bar.setMaximumWidth(120)
+        self.busy_bar.setVisible(False)
         self.mesh_label = QLabel()
+        self.statusBar().addPermanentWidget(self.busy_bar)
         self.statusBar().addPermanentWidget(self.mesh_label)
         self.statusBar().showMessage("Ready", 3000)
 
@@ -285,7 +296,10 @@ class MainWindow(QMainWindow):
         """Frame the shown mesh from the front (View > Reset camera, key F)."""
         mesh = self.shown_mesh()
         if mesh is not None and mesh.n_vertices:
-            frame_camera(self.viewport, mesh.bounds)
+            up = forward = None
+            if mesh is not self.template and self.target_axes is not None:
+                up, forward = (AXIS_VECTORS[axis] for axis in self.target_axes)
+            frame_camera(self.viewport, mesh.bounds, up=up, forward=forward)
         self.viewport.render()
 
     def _apply_style(self, *_args) -> None:
@@ -336,6 +350,7 @@ class MainWindow(QMainWindow):
             self.show_error("Cannot open file", message)
             return False
         self.target = target
+        self.target_axes = None
         summary = target_summary(target)
         self._show_summary(summary)
         self.show_template_action.setEnabled(True)
@@ -345,7 +360,42 @@ class MainWindow(QMainWindow):
         self.setWindowTitle(f"{path.name} - faceapp")
         note = f" ({len(target.warnings)} warnings)" if target.warnings else ""
         self.statusBar().showMessage(f"Opened {path.name}{note}", 5000)
+        self._estimate_orientation(target)
         return True
+
+    def _estimate_orientation(self, target) -> None:
+        """Estimate which way the target faces in a worker thread, then frame it from the front."""
+        from faceapp.pipeline.target import target_orientation
+
+        self.target_labels["facing"].setText("estimating...")
+        self.busy_bar.setVisible(True)
+        self.busy_bar.setToolTip("Estimating which way the target faces")
+        worker = create_worker(target_orientation, target, _start_thread=False)
+        worker.returned.connect(lambda orientation: self._on_orientation(target, orientation))
+        worker.errored.connect(lambda _error: self._on_orientation(target, None))
+        worker.finished.connect(lambda: self._on_worker_finished(worker))
+        self._orientation_worker = worker
+        worker.start()
+
+    def _on_orientation(self, target, orientation) -> None:
+        if target is not self.target or self._closed:  # another file was opened meanwhile
+            return
+        if orientation is None:
+            self.target_labels["facing"].setText("unknown")
+            return
+        self.target_axes = (orientation.up_axis, orientation.forward_axis)
+        self.target_labels["facing"].setText(f"{orientation.forward_axis}, up {orientation.up_axis}")
+        self.target_labels["facing"].setToolTip(
+            f"Estimated from the shape: forward confidence {orientation.forward_confidence:.2f}, "
+            f"up confidence {orientation.up_confidence:.2f}")
+        if not self.show_template_action.isChecked():
+            self.reset_camera()
+
+    def _on_worker_finished(self, worker) -> None:
+        if worker is self._orientation_worker:
+            self._orientation_worker = None
+            if not self._closed:
+                self.busy_bar.setVisible(False)
 
     def _show_summary(self, summary: dict) -> None:
         size = [hi - lo for lo, hi in zip(summary["bounds"]["min"], summary["bounds"]["max"])]
@@ -390,6 +440,9 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, lambda: self.open_file(files[0]))
 
     def closeEvent(self, event) -> None:
+        self._closed = True
+        if self._orientation_worker is not None:
+            self._orientation_worker.quit()
         settings = self._settings()
         settings.setValue("window/geometry", self.saveGeometry())
         settings.setValue("window/state", self.saveState())

@@ -48,3 +48,18 @@ def target_summary(target: Target) -> dict:
         "diagonal": mesh.diagonal,
         "warnings": list(target.warnings),
     }
+
+
+def target_orientation(target: Target):
+    """The likely orientation of the target's face (:class:`faceapp.core.orientation.Orientation`),
+    or None when it cannot be estimated (too few points, no clear symmetry plane).
+
+    Takes a few seconds on a 50k-vertex mesh: the GUI runs it in a worker thread.
+    """
+    from faceapp.core.orientation import estimate_orientation
+
+    mesh = target.mesh
+    try:
+        return estimate_orientation(mesh.vertices, None if mesh.is_points else mesh.triangles)
+    except ValueError:
+        return None
