@@ -103,29 +103,24 @@ def file_sha256(path: Path) -> str:
 
 # ---------------------------------------------------------------------------- image warping
 def warp_affine(image: np.ndarray, matrix: np.ndarray, size: int) -> np.ndarray:
-    """Sample a ``size x size`` float32 image from ``image`` through an affine map.
+    """Sample a ``size x size`` float32 image from ``image`` through an affine map (Pillow, bilinear).
 
-    image  : (h, w, 3) uint8 or float
+    image  : (h, w, 3) uint8
     matrix : (2, 3) float  output pixel centre (col + 0.5, row + 0.5, 1) -> source (x, y)
              in continuous pixel coordinates (pixel centres at +0.5)
-    returns: (size, size, 3) float32 in the source's value range; outside the image is
-             replicated from the border (MediaPipe's BORDER_REPLICATE).
-    Downscaling by more than 1.5x is prefiltered with a Gaussian against aliasing.
+    returns: (size, size, 3) float32 in 0..255; outside the image is black (the renderings'
+             background). Downscaling by more than 1.5x is prefiltered with a Gaussian
+             against aliasing.
     """
-    from scipy import ndimage
+    from PIL import Image, ImageFilter
 
-    src = np.asarray(image, dtype=np.float32)
+    source = Image.fromarray(np.ascontiguousarray(image[..., :3], dtype=np.uint8))
     scale = float(np.sqrt(abs(np.linalg.det(matrix[:, :2]))))  # source pixels per output pixel
     if scale > 1.5:
-        sigma = 0.5 * (scale - 1.0)
-        src = ndimage.gaussian_filter(src, sigma=(sigma, sigma, 0), mode="nearest")
-    cols, rows = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
-    xs = matrix[0, 0] * cols + matrix[0, 1] * rows + matrix[0, 2] - 0.5
-    ys = matrix[1, 0] * cols + matrix[1, 1] * rows + matrix[1, 2] - 0.5
-    out = np.empty((size, size, src.shape[2]), np.float32)
-    for channel in range(src.shape[2]):
-        out[..., channel] = ndimage.map_coordinates(src[..., channel], [ys, xs], order=1, mode="nearest")
-    return out
+        source = source.filter(ImageFilter.GaussianBlur(radius=0.5 * (scale - 1.0)))
+    warped = source.transform((size, size), Image.Transform.AFFINE, data=tuple(np.asarray(matrix, float).ravel()),
+                              resample=Image.Resampling.BILINEAR)
+    return np.asarray(warped, dtype=np.float32)
 
 
 def roi_matrix(center, size: float, rotation: float, out_size: int) -> np.ndarray:
