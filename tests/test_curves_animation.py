@@ -29,7 +29,7 @@ def test_indirect_frame_is_neutral_plus_weighted_deltas(face):
     rng = np.random.default_rng(1)
     scale = np.abs(mesh.vertices).max()
     for weights in (rng.uniform(0, 1, len(names)),                    # dense: one sgemv
-                    np.where(np.arange(len(names)) % 4 == 0, 0.7, 0.0),  # sparse: a few saxpy
+                    np.where(np.arange(len(names)) % 4 == 1, 0.7, 0.0),  # sparse: a few saxpy
                     np.zeros(len(names))):
         frame = evaluator.frame(weights)
         assert frame.dtype == np.float32 and frame.shape == mesh.vertices.shape
@@ -42,7 +42,7 @@ def test_sparse_and_dense_paths_agree(face):
     evaluator = BlendshapeEvaluator(mesh.vertices, deltas)
     weights = np.zeros(len(names))
     weights[[1, 6]] = [0.3, 0.9]
-    sparse = evaluator.frame(weights)            # 2 of 10 active: saxpy path
+    sparse = evaluator.frame(weights)            # 2 of 10 active: saxpy path (at most a third)
     weights_dense = weights.copy()
     weights_dense[weights_dense == 0] = 1e-30    # all active: sgemv path, same values
     dense = evaluator.frame(weights_dense)

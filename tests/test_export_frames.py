@@ -36,7 +36,7 @@ def test_obj_and_ply_frames_round_trip_in_the_target_order(animated, tmp_path):
     for i, frame in enumerate(frames):
         obj, _ = parse_obj((folder / frame_file_name(i, "obj", len(frames))).read_text())
         assert obj.n_vertices == mesh.n_vertices
-        assert np.array_equal(obj.vertices, frame.astype(np.float64))       # exact, same order
+        assert np.array_equal(obj.vertices.astype(np.float32), frame)       # exact, same order
         assert np.array_equal(obj.face_vertices, mesh.face_vertices)        # same polygons
         assert np.array_equal(obj.face_offsets, mesh.face_offsets)
         assert np.array_equal(obj.face_uvs, mesh.face_uvs) and np.array_equal(obj.uvs, mesh.uvs)

@@ -114,8 +114,9 @@ class BlendshapeEvaluator:
             raise ValueError(f"out must be a C-contiguous float32 array of shape {self.neutral.shape}")
         flat = out.reshape(-1)
         active = np.flatnonzero(w)
-        if 2 * len(active) <= self.n_shapes:
+        if 3 * len(active) <= self.n_shapes:
             # few active shapes: copy the neutral, then y += w_j * D_j in place for each of them
+            # (each saxpy streams a basis row and the output twice; sgemv streams every row once)
             np.copyto(flat, self._neutral_flat)
             for j in active:
                 blas.saxpy(self._basis[j], flat, a=float(w[j]))

@@ -2,7 +2,8 @@
 
 Every frame is the target in its own topology and vertex order (vertex ``i`` of every file is
 vertex ``i`` of the target), with its UVs, groups and materials, written with faceapp's own
-OBJ and PLY writers (:func:`faceapp.io.obj.format_obj`, :func:`faceapp.io.ply.format_ply`).
+OBJ and PLY writers (:func:`faceapp.io.obj.format_obj`, :func:`faceapp.io.ply.format_ply`):
+each formats the mesh once, and every frame only rewrites the vertex positions in that output.
 The file's own normals are dropped: they belong to the neutral shape and would be wrong on a
 deformed frame (consumers recompute them). A ``manifest.json`` lists the files, the frame rate
 and the frame times.
@@ -40,8 +41,9 @@ class _ObjFrames:
 
     :func:`faceapp.io.obj.format_obj` formats the whole mesh once; every frame then reuses
     its text before and after the vertex block (UVs, normals, groups, materials, faces) and
-    formats just its positions the way ``format_obj`` does (``repr``: exact round trip), keeping
-    any per-vertex colours. If the block cannot be found, every frame is formatted in full.
+    formats just its positions, keeping any per-vertex colours: float64 positions the way
+    ``format_obj`` does (``repr``), float32 ones (the evaluators' output) with 9 significant
+    digits; both read back exactly. If the block cannot be found, every frame is formatted in full.
     """
 
     def __init__(self, mesh: Mesh):
@@ -66,16 +68,55 @@ class _ObjFrames:
 
             return format_obj(replace(self.mesh, vertices=positions))
         rows = positions.tolist()
-        body = "\n".join([f"v {x!r} {y!r} {z!r}{tail}" for (x, y, z), tail in zip(rows, self.tails)])
+        if positions.dtype == np.float32:
+            # 9 significant digits read back as exactly the same float32 (what the evaluators make)
+            body = "\n".join(["v %.9g %.9g %.9g%s" % (x, y, z, tail) for (x, y, z), tail in zip(rows, self.tails)])
+        else:
+            body = "\n".join([f"v {x!r} {y!r} {z!r}{tail}" for (x, y, z), tail in zip(rows, self.tails)])
         return self.prefix + body + self.suffix
 
 
-def _frame_bytes(mesh: Mesh, fmt: str, obj_frames: _ObjFrames | None = None) -> bytes:
-    if fmt == "obj":
-        return obj_frames.text(mesh.vertices).encode("utf-8")
-    from faceapp.io.ply import format_ply
+class _PlyFrames:
+    """Binary PLY bytes of many frames of one mesh: only the x/y/z of the vertex rows change.
 
-    return format_ply(mesh, binary=True)
+    :func:`faceapp.io.ply.format_ply` writes a header, one fixed-size record per vertex
+    starting with double x, y, z, then the faces. Its output for the neutral is kept and, per
+    frame, the positions are written into a copy of the vertex block. The layout is checked
+    once against a full ``format_ply`` of moved vertices; if it differs, every frame is
+    formatted in full.
+    """
+
+    def __init__(self, mesh: Mesh):
+        from faceapp.io.ply import format_ply
+
+        self.mesh = mesh
+        data = format_ply(mesh, binary=True)
+        marker = b"end_header\n"
+        n = mesh.n_vertices
+        head = data.find(marker) + len(marker)
+        record = 24 + (mesh.colors.shape[1] if mesh.colors is not None else 0)
+        self.fast = head > len(marker) and n > 0 and len(data) >= head + n * record
+        if self.fast:
+            self.head, self.record = data[:head], record
+            self.block = np.frombuffer(data, np.uint8, n * record, head).reshape(n, record).copy()
+            self.tail = data[head + n * record:]
+            probe = mesh.vertices * 1.5 + 0.25
+            self.fast = self.bytes(probe) == format_ply(replace(mesh, vertices=probe), binary=True)
+
+    def bytes(self, positions: np.ndarray) -> bytes:
+        if not self.fast:
+            from faceapp.io.ply import format_ply
+
+            return format_ply(replace(self.mesh, vertices=positions), binary=True)
+        block = self.block.copy()
+        block[:, :24] = np.ascontiguousarray(positions, dtype="<f8").view(np.uint8).reshape(-1, 24)
+        return self.head + block.tobytes() + self.tail
+
+
+def _frame_bytes(positions: np.ndarray, fmt: str, writers: dict) -> bytes:
+    if fmt == "obj":
+        return writers["obj"].text(positions).encode("utf-8")
+    return writers["ply"].bytes(positions)
 
 
 def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | None = None,
@@ -100,20 +141,22 @@ def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | 
     folder = Path(folder)
     base = replace(mesh, normals=None, face_normals=None, vertex_normals=None)
     names: list[list[str]] = []
-    obj_frames = _ObjFrames(base) if "obj" in formats else None
+    writers = {"obj": _ObjFrames(base) if "obj" in formats else None,
+               "ply": _PlyFrames(base) if "ply" in formats else None}
     with atomic_folder(folder) as temp:
         for index, positions in enumerate(frames):
             check_cancelled(cancel)
             if index >= count:
                 raise ExportError(f"more frames than the {count} announced")
-            positions = np.asarray(positions, dtype=np.float64)
+            positions = np.asarray(positions)
+            if positions.dtype != np.float32:
+                positions = positions.astype(np.float64)
             if positions.shape != mesh.vertices.shape:
                 raise ExportError(f"frame {index + 1} has shape {positions.shape}, the target {mesh.vertices.shape}")
-            frame_mesh = replace(base, vertices=positions)
             row = []
             for fmt in formats:
                 name = frame_file_name(index, fmt, count, prefix)
-                (temp / name).write_bytes(_frame_bytes(frame_mesh, fmt, obj_frames))
+                (temp / name).write_bytes(_frame_bytes(positions, fmt, writers))
                 row.append(name)
             names.append(row)
             report(progress, index + 1, count, f"frame {index + 1}/{count}")
