@@ -267,6 +267,7 @@ def test_the_target_is_framed_from_the_front_once_its_orientation_is_known(windo
     qtbot.waitUntil(lambda: window.target_axes is not None, timeout=60000)
     assert window.target_axes == ("+Y", "-Z")
     assert window.target_labels["facing"].text() == "-Z, up +Y"
+    assert window.target_labels["parts"].text() == "1" and window.target_labels["holes"].text() == "0"
     qtbot.waitUntil(lambda: not window.busy_bar.isVisible(), timeout=5000)
     camera = window.viewport.camera
     direction = np.subtract(camera.position, camera.focal_point)

@@ -330,7 +330,7 @@ class MainWindow(QMainWindow):
 
         Returns True when the file was opened.
         """
-        from faceapp.pipeline.target import load_target, target_summary
+        from faceapp.pipeline.target import load_target
 
         path = Path(path)
         self.statusBar().showMessage(f"Opening {path.name}...")
@@ -351,8 +351,7 @@ class MainWindow(QMainWindow):
             return False
         self.target = target
         self.target_axes = None
-        summary = target_summary(target)
-        self._show_summary(summary)
+        self._show_counts(target)
         self.show_template_action.setEnabled(True)
         self.show_template_action.setChecked(False)
         self.show_target()
@@ -360,26 +359,32 @@ class MainWindow(QMainWindow):
         self.setWindowTitle(f"{path.name} - faceapp")
         note = f" ({len(target.warnings)} warnings)" if target.warnings else ""
         self.statusBar().showMessage(f"Opened {path.name}{note}", 5000)
-        self._estimate_orientation(target)
+        self._describe_in_background(target)
         return True
 
-    def _estimate_orientation(self, target) -> None:
-        """Estimate which way the target faces in a worker thread, then frame it from the front."""
-        from faceapp.pipeline.target import target_orientation
+    def _describe_in_background(self, target) -> None:
+        """Count parts and holes and estimate which way the target faces, in a worker thread;
+        then fill in the Target panel and frame the target from the front."""
+        from faceapp.pipeline.target import target_orientation, target_summary
 
-        self.target_labels["facing"].setText("estimating...")
+        for key in ("parts", "holes", "facing"):
+            self.target_labels[key].setText("...")
         self.busy_bar.setVisible(True)
-        self.busy_bar.setToolTip("Estimating which way the target faces")
-        worker = create_worker(target_orientation, target, _start_thread=False)
-        worker.returned.connect(lambda orientation: self._on_orientation(target, orientation))
-        worker.errored.connect(lambda _error: self._on_orientation(target, None))
+        self.busy_bar.setToolTip("Describing the target: parts, holes, which way it faces")
+        worker = create_worker(lambda: (target_summary(target), target_orientation(target)),
+                               _start_thread=False)
+        worker.returned.connect(lambda result: self._on_described(target, *result))
+        worker.errored.connect(lambda _error: self._on_described(target, None, None))
         worker.finished.connect(lambda: self._on_worker_finished(worker))
         self._orientation_worker = worker
         worker.start()
 
-    def _on_orientation(self, target, orientation) -> None:
+    def _on_described(self, target, summary, orientation) -> None:
         if target is not self.target or self._closed:  # another file was opened meanwhile
             return
+        if summary is not None:
+            self.target_labels["parts"].setText(str(summary["parts"]))
+            self.target_labels["holes"].setText(str(summary["holes"]))
         if orientation is None:
             self.target_labels["facing"].setText("unknown")
             return
@@ -397,14 +402,16 @@ class MainWindow(QMainWindow):
             if not self._closed:
                 self.busy_bar.setVisible(False)
 
-    def _show_summary(self, summary: dict) -> None:
-        size = [hi - lo for lo, hi in zip(summary["bounds"]["min"], summary["bounds"]["max"])]
-        values = {"file": summary["file"], "kind": summary["kind"],
-                  "vertices": f"{summary['vertices']:,}", "faces": f"{summary['faces']:,}",
-                  "parts": str(summary["parts"]), "holes": str(summary["holes"]),
-                  "size": " x ".join(f"{s:.4g}" for s in size)}
+    def _show_counts(self, target) -> None:
+        """What is known at once: file, kind, counts, size (parts and holes follow, see
+        :meth:`_describe_in_background`)."""
+        mesh = target.mesh
+        size = mesh.bounds[1] - mesh.bounds[0]
+        values = {"file": target.path.name, "kind": mesh.kind, "vertices": f"{mesh.n_vertices:,}",
+                  "faces": f"{mesh.n_faces:,}", "size": " x ".join(f"{s:.4g}" for s in size)}
         for key, value in values.items():
             self.target_labels[key].setText(value)
+        self.target_labels["file"].setToolTip(str(target.path))
 
     def show_error(self, title: str, message: str) -> None:
         """Show a one-line error; the window stays up."""
