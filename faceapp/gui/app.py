@@ -47,7 +47,7 @@ def create_application(argv: list[str] | None = None):
 def run_gui(path=None) -> int:
     """Open the main window (and ``path`` in it, when given); returns the exit code."""
     app = create_application()
-    from PySide6.QtCore import QTimer
+    from PySide6.QtCore import QThreadPool, QTimer
 
     from faceapp.gui.main_window import MainWindow
 
@@ -55,4 +55,6 @@ def run_gui(path=None) -> int:
     window.show()
     if path is not None:
         QTimer.singleShot(0, lambda: window.open_file(path))
-    return int(app.exec())
+    code = int(app.exec())
+    QThreadPool.globalInstance().waitForDone(30000)  # let background workers finish their step
+    return code

@@ -34,6 +34,9 @@ from faceapp.gui.viewport import (BACKGROUND_BOTTOM, BACKGROUND_TOP, SKIN_COLOR,
 MESH_FILE_FILTER = ("Meshes and point clouds (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp);;"
                     "All files (*)")
 MAX_RECENT_FILES = 8
+# Background workers still running, kept alive here so a worker outlives a closed window
+# (its results are then dropped) instead of being deleted while its thread runs.
+RUNNING_WORKERS: set = set()
 AXIS_VECTORS = {"+X": (1.0, 0.0, 0.0), "-X": (-1.0, 0.0, 0.0), "+Y": (0.0, 1.0, 0.0),
                 "-Y": (0.0, -1.0, 0.0), "+Z": (0.0, 0.0, 1.0), "-Z": (0.0, 0.0, -1.0)}
 
@@ -271,7 +274,7 @@ class MainWindow(QMainWindow):
         else:
             add_mesh_actor(self.viewport, self.template, "template", color=TEMPLATE_COLOR)
             self.mesh_label.setText(f"template: {self.template.n_vertices:,} vertices")
-        self._apply_style()
+        self._apply_style(render=False)
         self.reset_camera()
 
     def show_target(self) -> None:
@@ -283,7 +286,7 @@ class MainWindow(QMainWindow):
         mesh = self.target.mesh
         self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, "
                                 f"{mesh.n_faces:,} faces")
-        self._apply_style()
+        self._apply_style(render=False)
         self.reset_camera()
 
     def shown_mesh(self) -> Mesh | None:
@@ -302,14 +305,15 @@ class MainWindow(QMainWindow):
             frame_camera(self.viewport, mesh.bounds, up=up, forward=forward)
         self.viewport.render()
 
-    def _apply_style(self, *_args) -> None:
+    def _apply_style(self, *_args, render: bool = True) -> None:
         """Surface or wireframe for the shown meshes (View > Wireframe); points stay points."""
         style = "wireframe" if self.wireframe_action.isChecked() else "surface"
         for name in ("template", "target"):
             actor = self.viewport.actors.get(name)
             if actor is not None and actor.prop.style.lower() != "points":
                 actor.prop.style = style
-        self.viewport.render()
+        if render:
+            self.viewport.render()
 
     def _on_show_template(self, checked: bool) -> None:
         if checked or self.target is None:
@@ -376,6 +380,8 @@ class MainWindow(QMainWindow):
         worker.returned.connect(lambda result: self._on_described(target, *result))
         worker.errored.connect(lambda _error: self._on_described(target, None, None))
         worker.finished.connect(lambda: self._on_worker_finished(worker))
+        worker.finished.connect(lambda: RUNNING_WORKERS.discard(worker))
+        RUNNING_WORKERS.add(worker)
         self._orientation_worker = worker
         worker.start()
 

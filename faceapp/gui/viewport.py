@@ -54,7 +54,7 @@ def add_mesh_actor(plotter, mesh: Mesh, name: str, color: str = SKIN_COLOR):
     of the file are used when present.
     """
     polydata = mesh_to_polydata(mesh)
-    style = dict(name=name, reset_camera=False, show_scalar_bar=False)
+    style = dict(name=name, reset_camera=False, show_scalar_bar=False, render=False)
     if "colors" in polydata.point_data:
         style.update(scalars="colors", rgb=True)
     else:
@@ -74,6 +74,7 @@ def frame_camera(plotter, bounds: np.ndarray, up: np.ndarray | None = None,
 
     up, forward : (3,) float unit axes of the shown object (default: Y up, +Z forward, the
     template's convention); the camera sits on the ``forward`` side so it sees the face.
+    Does not render: the caller renders once when the scene is ready.
     """
     bounds = np.asarray(bounds, dtype=np.float64).reshape(2, 3)
     up = np.array([0.0, 1.0, 0.0]) if up is None else np.asarray(up, dtype=np.float64)
@@ -81,5 +82,5 @@ def frame_camera(plotter, bounds: np.ndarray, up: np.ndarray | None = None,
     centre = bounds.mean(axis=0)
     size = max(float(np.linalg.norm(bounds[1] - bounds[0])), 1e-12)
     plotter.camera_position = [tuple(centre + forward * 2.0 * size), tuple(centre), tuple(up)]
-    plotter.reset_camera()
+    plotter.reset_camera(render=False)
     plotter.reset_camera_clipping_range()
