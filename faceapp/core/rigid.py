@@ -230,3 +230,155 @@ def affine_from_points(source, target, weights=None, prior: Similarity | Affine 
     sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
     linear = (u * sigma) @ vt
     return Affine(linear, mu_t - linear @ mu_s)
+
+
+def affine_point_to_plane(source, target, normals, weights=None, landmark_source=None, landmark_target=None,
+                          landmark_weights=None, prior: Similarity | Affine | None = None,
+                          regularization: float = 0.05, max_stretch: float = 2.0) -> Affine:
+    """The affine map minimising point-to-plane distances plus landmark distances.
+
+    ``sum_i w_i (n_i . (A s_i + b - t_i))^2 + sum_k v_k |A l_k + b - m_k|^2 + R(A)`` with
+    ``R(A) = regularization * W * var * |A - A_0|_F^2`` toward the prior's linear part (``W`` the
+    total weight, ``var`` the weighted source variance per axis: unitless), stretches kept
+    within ``[1/max_stretch, max_stretch]`` of the prior's scale; a fit that would reflect or
+    collapse returns the prior. Point-to-plane pairs let the surface slide, so the fit follows
+    the target's shape rather than the closest-point bias of point-to-point pairs.
+
+    source, target : (m, 3) float  template points and their matches on the target
+    normals        : (m, 3) float  unit target normals at the matches
+    landmark_source, landmark_target : (k, 3) float  pairs fitted point-to-point, or None
+    prior          : the transform regularised toward (required when there are no landmarks)
+    """
+    s, t, w = _pairs(source, target, weights)
+    nrm = as_finite_points(normals, "normals")
+    if nrm.shape != s.shape:
+        raise ValueError("normals must have one row per source point")
+    if landmark_source is not None:
+        ls, lt, lw = _pairs(landmark_source, landmark_target, landmark_weights)
+    else:
+        ls, lt, lw = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    if prior is None:
+        if len(ls) < 3:
+            raise ValueError("affine_point_to_plane needs a prior or at least 3 landmark pairs")
+        prior = similarity_from_points(ls, lt, lw)
+    prior_affine = prior if isinstance(prior, Affine) else Affine.from_similarity(prior)
+    total = w.sum() + lw.sum()
+    centre = (w @ s + lw @ ls) / total
+    sc, lsc = s - centre, ls - centre
+    spread = float(np.sqrt((w @ np.einsum("ij,ij->i", sc, sc) + lw @ np.einsum("ij,ij->i", lsc, lsc)) / total))
+    if spread <= 0:
+        return prior_affine
+    sc, lsc = sc / spread, lsc / spread        # unknowns: A' = A * spread, b' = A centre + b
+    # rows: point-to-plane  [outer(n, s).ravel(), n] . theta = n . t
+    rows = [np.concatenate([np.einsum("ia,ib->iab", nrm, sc).reshape(-1, 9), nrm], axis=1)]
+    values = [np.einsum("ij,ij->i", nrm, t)]
+    row_w = [w]
+    for a in range(3):                          # landmark rows, one per coordinate
+        block = np.zeros((len(lsc), 12))
+        block[:, 3 * a:3 * a + 3] = lsc
+        block[:, 9 + a] = 1.0
+        rows.append(block)
+        values.append(lt[:, a])
+        row_w.append(lw)
+    jac = np.concatenate(rows)
+    rhs = np.concatenate(values)
+    rw = np.concatenate(row_w) / total
+    normal = (jac * rw[:, None]).T @ jac
+    b = (jac * rw[:, None]).T @ rhs
+    lam = regularization / 3.0                  # spread-normalised: var per axis = 1/3
+    prior_linear = prior_affine.linear * spread
+    normal[:9, :9] += lam * np.eye(9)
+    b[:9] += lam * prior_linear.ravel()
+    if np.linalg.cond(normal) > 1e12:
+        return prior_affine
+    theta = np.linalg.solve(normal, b)
+    linear = theta[:9].reshape(3, 3) / spread
+    if np.linalg.det(linear) <= 0:
+        return prior_affine
+    u, sigma, vt = np.linalg.svd(linear)
+    prior_scale = float(np.cbrt(np.linalg.det(prior_affine.linear)))
+    sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
+    linear = (u * sigma) @ vt
+    # b' = A centre + b  ->  b = theta[9:] - A centre (with the clipped A; translation refitted
+    # so that the weighted landmark/plane centroid stays where the solve put it)
+    translation = theta[9:] - linear @ centre
+    return Affine(linear, translation)
+
+
+def _surface_pairs(points, normals, index, transform, max_distance, max_angle_degrees):
+    """Matches of the transformed template points on the target kept by the filters."""
+    from faceapp.core.correspondence import compatible_matches
+
+    moved = transform.apply(points)
+    moved_normals = (transform.apply_normals(normals) if isinstance(transform, Affine)
+                     else transform.apply_vectors(normals))
+    matches = index.closest(moved)
+    keep = compatible_matches(matches, moved, moved_normals, max_distance, max_angle_degrees)
+    return np.flatnonzero(keep), matches
+
+
+def _icp(fit, points, normals, index, initial, landmark_source, landmark_target, max_distance,
+         iterations, max_angle_degrees, landmark_share, tolerance):
+    """Alternate closest points and ``fit(points, matches, kept, landmark weight, current)``."""
+    lm_s = as_finite_points(landmark_source, "template landmarks")
+    lm_t = as_finite_points(landmark_target, "target landmarks")
+    if lm_s.shape != lm_t.shape:
+        raise ValueError("template and target landmarks differ in shape")
+    transform = initial
+    used = 0
+    for used in range(1, iterations + 1):
+        kept, matches = _surface_pairs(points, normals, index, transform, max_distance, max_angle_degrees)
+        if len(kept) < 3:
+            break
+        landmark_weight = landmark_share * len(kept) / max(len(lm_s), 1)
+        updated = fit(points[kept], matches, kept, lm_s, lm_t, landmark_weight, transform)
+        change = np.abs(updated.apply(points) - transform.apply(points)).max()
+        transform = updated
+        if change < tolerance:
+            break
+    return transform, used
+
+
+def scaled_icp(points, normals, index, initial: Similarity, landmark_source, landmark_target,
+               max_distance: float, iterations: int = 10, max_angle_degrees: float = 60.0,
+               landmark_share: float = 1.0, tolerance: float = 0.0) -> tuple[Similarity, int]:
+    """Scaled ICP: refine a similarity by alternating closest points and Umeyama fits.
+
+    Every fit uses the template ``points`` whose closest target point passes the filters
+    (distance, normal angle, not on the target's boundary) plus the landmark pairs, which
+    carry ``landmark_share`` times the total weight of the surface pairs (so a surface that
+    extends beyond the face cannot drag the fit away from the landmarks).
+
+    points          : (n, 3) float  template vertices (template coordinates)
+    normals         : (n, 3) float  their unit normals
+    index           : faceapp.core.correspondence.SurfaceIndex of the target
+    landmark_source : (k, 3) float  template landmarks; landmark_target (k, 3) the target's
+    max_distance    : longest accepted match, target units
+    tolerance       : stop when no point moves more than this (target units)
+    returns         : (the similarity, iterations used)
+    """
+    def fit(source, matches, kept, lm_s, lm_t, landmark_weight, _):
+        weights = np.concatenate([np.ones(len(source)), np.full(len(lm_s), landmark_weight)])
+        return similarity_from_points(np.concatenate([source, lm_s]),
+                                      np.concatenate([matches.points[kept], lm_t]), weights)
+
+    return _icp(fit, points, normals, index, initial, landmark_source, landmark_target, max_distance,
+                iterations, max_angle_degrees, landmark_share, tolerance)
+
+
+def affine_icp(points, normals, index, initial: Similarity, landmark_source, landmark_target,
+               max_distance: float, iterations: int = 10, max_angle_degrees: float = 60.0,
+               landmark_share: float = 1.0, regularization: float = 0.05, max_stretch: float = 2.0,
+               tolerance: float = 0.0) -> tuple[Affine, int]:
+    """The global affine stage: ICP with point-to-plane :func:`affine_point_to_plane` fits.
+
+    Each fit is regularised toward ``initial`` (the scaled-ICP similarity), with stretches
+    limited to ``[1/max_stretch, max_stretch]`` times its scale, so it cannot collapse or reflect.
+    """
+    def fit(source, matches, kept, lm_s, lm_t, landmark_weight, _):
+        return affine_point_to_plane(source, matches.points[kept], matches.face_normals[kept], None, lm_s, lm_t,
+                                     np.full(len(lm_s), landmark_weight), prior=initial,
+                                     regularization=regularization, max_stretch=max_stretch)
+
+    return _icp(fit, points, normals, index, Affine.from_similarity(initial), landmark_source,
+                landmark_target, max_distance, iterations, max_angle_degrees, landmark_share, tolerance)

@@ -1,0 +1,507 @@
+"""Non-rigid registration of the template to a target: rigid start, then coarse-to-fine fitting.
+
+SPEC section 1. The template (coarse ~1,200 vertices, then dense ~4,700) is deformed toward
+the target by minimising, for the vertex positions ``x`` (n, 3),
+
+    E = a * E_c + b * E_s + c * E_m
+
+- ``E_c`` resemble-point (data) term: ``sum_i w_i |x_i - p_i|^2`` where ``p_i`` is the vertex's
+  projection onto the tangent plane of its closest target point (point-to-plane, which keeps
+  one matrix for x, y and z); ``w_i`` is 1 for matches passing the filters (distance, normal
+  compatibility, not on the target's boundary, optional curvature agreement), else 0.
+- ``E_s`` smoothness, one of
+  ``"bending"`` (default): ``|L (x - x_rest)|^2``, ``L`` the uniform graph Laplacian of the
+  template and ``x_rest`` the affinely placed template: it resists bending of the displacement
+  but not the local scale changes of a real identity change;
+  ``"membrane"``: ``|G (x - x_rest)|^2``, ``G`` the edge-difference operator;
+  ``"edge_length"`` (the paper's): ``sum_edges (|x_i - x_j| - |x^o_i - x^o_j|)^2``, linearised as
+  ``|G x - l^o * u|^2`` with ``u`` the current unit edge directions (``x^o`` = ``x_rest``).
+- ``E_m`` landmark term: ``sum_k |B_k x - t_k|^2``, each landmark barycentric in a template
+  triangle.
+
+Each iteration solves the normal equations ``(a W + b S + c B^T B) x = rhs`` (a sparse
+Cholesky factor from ``cholespy``). The factor is reused while the match set barely changes:
+then one correction step ``x += M_f^-1 (rhs - M x)`` (exact at convergence) replaces a new
+factorisation. The matrix is unitless, so nothing depends on the target's units; thresholds
+are fractions of the face size (the diagonal of the target landmarks' bounding box).
+
+:func:`register_iter` is a generator: it yields a :class:`RegistrationStep` per iteration
+(cheap: a fresh copy of the current vertices), can be abandoned between yields (``close()``
+or stop iterating) and returns a :class:`RegistrationResult` (``StopIteration.value``);
+:func:`register` drains it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from faceapp.core.correspondence import SurfaceIndex, compatible_matches
+from faceapp.core.geometry import vertex_normals
+from faceapp.core.rigid import Affine, Similarity, affine_icp, scaled_icp, similarity_from_points
+from faceapp.core.types import FloatArray, as_finite_points
+
+SMOOTHNESS_TERMS = ("bending", "membrane", "edge_length")
+STAGES = ("rigid", "affine", "coarse", "dense")
+
+
+@dataclass(frozen=True)
+class ScheduleStep:
+    """One step of the stiffness schedule.
+
+    stiffness       : weight ``b`` of the smoothness term relative to a matched vertex's data weight
+    landmark_weight : weight ``c`` of each landmark
+    max_iterations  : closest-point/solve rounds at most (fewer once nothing moves)
+    """
+
+    stiffness: float
+    landmark_weight: float
+    max_iterations: int
+
+
+def _schedule(*steps) -> tuple[ScheduleStep, ...]:
+    return tuple(ScheduleStep(*s) for s in steps)
+
+
+@dataclass(frozen=True)
+class RegistrationOptions:
+    """Every parameter of a registration, with the defaults that measured best.
+
+    coarse_schedule / dense_schedule : stiffness schedules, stiff to detailed (SPEC section 1)
+    smoothness         : "bending" (default), "membrane" or "edge_length" (the paper's term)
+    bending_factor     : the bending term's stiffness is this times the schedule's (its rows are
+                         second differences, smaller than the first differences of the others)
+    data_weight        : weight ``a`` of each matched vertex
+    max_distance       : matches farther than this fraction of the face size are dropped
+    max_normal_angle   : matches whose normal differs by more (degrees) are dropped
+    rigid_max_distance / rigid_max_normal_angle : the same filters during the rigid and affine stages
+    convergence        : a schedule step ends when no vertex moves more than this fraction of the face size
+    refactor_fraction  : refactorise when more than this fraction of the match weights changed
+    rigid_iterations   : scaled-ICP rounds on the surface (after the closed-form landmark fit)
+    affine_iterations  : global affine rounds (0 skips the affine stage)
+    affine_regularization : pull of the affine fit toward the similarity (unitless)
+    max_stretch        : the affine map's stretches stay within [1/x, x] of the similarity's scale
+    landmark_share     : rigid/affine stages: landmarks carry this times the surface pairs' weight
+    dense              : fit the dense level after the coarse one (False: coarse only)
+    curvature_filter   : also drop matches whose Gaussian curvature disagrees (the paper's
+                         "most resembling point"; measured neutral or worse, off by default)
+    workers            : threads for closest-point queries (-1: all cores)
+    """
+
+    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((20, 20, 10), (5, 10, 10), (2, 5, 10), (1, 5, 15))
+    dense_schedule: tuple[ScheduleStep, ...] = _schedule((2, 5, 6), (1, 5, 10))
+    smoothness: str = "bending"
+    bending_factor: float = 3.0
+    data_weight: float = 1.0
+    max_distance: float = 0.05
+    max_normal_angle: float = 45.0
+    rigid_max_distance: float = 0.1
+    rigid_max_normal_angle: float = 60.0
+    convergence: float = 2e-4
+    refactor_fraction: float = 0.02
+    rigid_iterations: int = 10
+    affine_iterations: int = 3
+    affine_regularization: float = 0.05
+    max_stretch: float = 2.0
+    landmark_share: float = 1.0
+    dense: bool = True
+    curvature_filter: bool = False
+    workers: int = 1
+
+    def __post_init__(self):
+        if self.smoothness not in SMOOTHNESS_TERMS:
+            raise ValueError(f"smoothness must be one of {SMOOTHNESS_TERMS}, got {self.smoothness!r}")
+        for name in ("coarse_schedule", "dense_schedule"):
+            steps = tuple(s if isinstance(s, ScheduleStep) else ScheduleStep(*s) for s in getattr(self, name))
+            if name == "coarse_schedule" and not steps:
+                raise ValueError("the coarse schedule needs at least one step")
+            for s in steps:
+                if s.stiffness < 0 or s.landmark_weight < 0 or s.max_iterations < 0:
+                    raise ValueError(f"{name}: weights and iteration counts must be non-negative")
+            object.__setattr__(self, name, steps)
+        if not 0 < self.max_normal_angle <= 180 or not 0 < self.rigid_max_normal_angle <= 180:
+            raise ValueError("normal angles must be in (0, 180] degrees")
+        if self.max_distance <= 0 or self.rigid_max_distance <= 0 or self.convergence <= 0:
+            raise ValueError("max_distance, rigid_max_distance and convergence must be positive")
+        if self.max_stretch < 1:
+            raise ValueError("max_stretch must be at least 1")
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationStep:
+    """One observable iteration.
+
+    stage     : "rigid", "affine", "coarse" or "dense"
+    iteration : running count within the stage (0 for the closed-form landmark fit)
+    vertices  : (n, 3) float  current vertices of ``level`` in target coordinates (a fresh copy)
+    residual  : mean distance of the matched vertices to the target, fraction of the face size
+    level     : "coarse" or "dense"
+    matched   : fraction of the level's vertices with an accepted match
+    """
+
+    stage: str
+    iteration: int
+    vertices: FloatArray
+    residual: float
+    level: str
+    matched: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """The conformed template.
+
+    dense / coarse      : (n_d, 3), (n_c, 3) float  conformed vertices in target coordinates
+                          (``dense`` is the coarse fit carried up when ``options.dense`` is False)
+    similarity          : template -> target similarity of the rigid stage
+    affine              : template -> target affine map of the affine stage (the rest shape)
+    iterations          : {"rigid", "affine", "coarse", "dense"}: iterations per stage
+    timings_s           : {"index", "rigid", "affine", "nonrigid_coarse", "nonrigid_dense"} seconds
+                          of computation (time spent by the caller between yields excluded)
+    landmark_residuals  : (k,) float  distance of each dense template landmark to the target's,
+                          fraction of the face size
+    face_size           : diagonal of the target landmarks' bounding box
+    flipped_normals     : the target's normals were found to point inward and were reversed
+    """
+
+    dense: FloatArray
+    coarse: FloatArray
+    similarity: Similarity
+    affine: Affine
+    iterations: dict
+    timings_s: dict
+    landmark_residuals: FloatArray
+    face_size: float
+    flipped_normals: bool = False
+    residual: float = 0.0
+
+
+# ---------------------------------------------------------------------- operators
+def edge_operator(triangles, n_vertices: int):
+    """(e, n) sparse: ``(G x)_e = x_i - x_j`` for every unique edge (i, j) of the triangles."""
+    import scipy.sparse as sp
+
+    f = np.asarray(triangles, dtype=np.int64)
+    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    pairs = np.unique(pairs, axis=0)
+    e = len(pairs)
+    rows = np.repeat(np.arange(e), 2)
+    values = np.tile([1.0, -1.0], e)
+    return sp.csr_matrix((values, (rows, pairs.ravel())), shape=(e, n_vertices)), pairs
+
+
+def uniform_laplacian(triangles, n_vertices: int):
+    """(n, n) sparse: ``(L x)_i = x_i - mean of x over the 1-ring of i`` (graph Laplacian)."""
+    import scipy.sparse as sp
+
+    g, pairs = edge_operator(triangles, n_vertices)
+    adjacency = sp.csr_matrix((np.ones(2 * len(pairs)), (pairs.ravel(), pairs[:, ::-1].ravel())),
+                              shape=(n_vertices, n_vertices))
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    inv = sp.diags(1.0 / np.where(degree > 0, degree, 1.0))
+    return (sp.identity(n_vertices, format="csr") - inv @ adjacency).tocsr()
+
+
+def landmark_operator(triangles, landmark_triangles, landmark_barycentric, n_vertices: int):
+    """(k, n) sparse: row k gives landmark k as barycentric combination of its triangle's corners."""
+    import scipy.sparse as sp
+
+    corners = np.asarray(triangles, dtype=np.int64)[np.asarray(landmark_triangles, dtype=np.int64)]
+    k = len(corners)
+    return sp.csr_matrix((np.asarray(landmark_barycentric, dtype=np.float64).ravel(),
+                          (np.repeat(np.arange(k), 3), corners.ravel())), shape=(k, n_vertices))
+
+
+def gaussian_curvature(vertices, triangles) -> FloatArray:
+    """(n,) float: angle defect over a third of the 1-ring area (0 on boundary vertices' missing part).
+
+    Multiplied by the squared face size it is unitless; used by the optional curvature filter.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(triangles, dtype=np.int64)
+    corners = v[f]
+    angle_sum = np.zeros(len(v))
+    area = np.zeros(len(v))
+    tri_area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    for k in range(3):
+        a = corners[:, (k + 1) % 3] - corners[:, k]
+        b = corners[:, (k + 2) % 3] - corners[:, k]
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        np.add.at(angle_sum, f[:, k], np.arccos(np.clip(cos, -1, 1)))
+        np.add.at(area, f[:, k], tri_area / 3)
+    return (2 * np.pi - angle_sum) / np.where(area > 0, area, np.inf)
+
+
+class _Factor:
+    """A sparse Cholesky factor (cholespy; scipy's sparse LU if cholespy is missing)."""
+
+    def __init__(self, matrix):
+        csc = matrix.tocsc()
+        csc.sort_indices()
+        self.n = csc.shape[0]
+        try:
+            from cholespy import CholeskySolverD, MatrixType
+
+            self._solver = CholeskySolverD(self.n, csc.indptr.astype(np.int32), csc.indices.astype(np.int32),
+                                           csc.data.astype(np.float64), MatrixType.CSC)
+            self._scipy = None
+        except ImportError:  # pragma: no cover - cholespy is a dependency
+            from scipy.sparse.linalg import factorized
+
+            self._solver = None
+            self._scipy = factorized(csc)
+
+    def solve(self, rhs: FloatArray) -> FloatArray:
+        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
+        if self._solver is not None:
+            out = np.zeros_like(rhs)
+            self._solver.solve(rhs, out)
+            return out
+        return np.stack([self._scipy(rhs[:, j]) for j in range(rhs.shape[1])], axis=1)
+
+
+# ---------------------------------------------------------------------- one level
+class _LevelFit:
+    """The sparse pieces of one template level, built once per registration."""
+
+    def __init__(self, level, rest: FloatArray, options: RegistrationOptions):
+        import scipy.sparse as sp
+
+        self.level = level
+        self.triangles = np.asarray(level.triangles, dtype=np.int64)
+        self.rest = rest
+        n = len(rest)
+        self.n = n
+        g, pairs = edge_operator(self.triangles, n)
+        self.g = g
+        self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
+        if options.smoothness == "bending":
+            lap = uniform_laplacian(self.triangles, n)
+            self.smooth = (lap.T @ lap).tocsr()
+        else:
+            self.smooth = (g.T @ g).tocsr()
+        self.smooth_rest = self.smooth @ rest
+        self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
+        self.landmarks_gram = (self.landmarks.T @ self.landmarks).tocsr()
+        self.identity = sp.identity(n, format="csr")
+        self.rest_curvature = None
+
+
+def _face_size(landmarks: FloatArray) -> float:
+    return float(np.linalg.norm(landmarks.max(axis=0) - landmarks.min(axis=0)))
+
+
+class _Clock:
+    """Accumulates computation time per stage, excluding the caller's time between yields."""
+
+    def __init__(self):
+        self.totals: dict[str, float] = {}
+        self._stage = None
+        self._start = 0.0
+
+    def start(self, stage: str):
+        self._stage, self._start = stage, time.perf_counter()
+
+    def pause(self):
+        if self._stage is not None:
+            self.totals[self._stage] = self.totals.get(self._stage, 0.0) + time.perf_counter() - self._start
+            self._stage = None
+
+    def resume(self, stage: str):
+        self.start(stage)
+
+
+def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[SurfaceIndex, bool]:
+    """The index with its normals reversed when most close matches face against the template's."""
+    matches = index.closest(points)
+    near = matches.distances <= max_distance
+    if near.sum() < 10:
+        return index, False
+    cos = np.einsum("ij,ij->i", normals[near], matches.normals[near])
+    if np.median(cos) < 0:
+        return index.flipped(), True
+    return index, False
+
+
+def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
+               schedule, stage: str, options: RegistrationOptions, face_size: float, clock: _Clock,
+               target_curvature=None):
+    """Generator over the schedule's iterations of one level; returns (vertices, iterations, residual)."""
+    max_distance = options.max_distance * face_size
+    tolerance = options.convergence * face_size
+    landmark_rhs = fit.landmarks.T @ target_landmarks
+    factor = None
+    factor_key = None
+    factor_weights = None
+    iteration = 0
+    residual = 0.0
+    for step in schedule:
+        b = step.stiffness * (options.bending_factor if options.smoothness == "bending" else 1.0)
+        c = step.landmark_weight
+        base = (b * fit.smooth + c * fit.landmarks_gram).tocsr()
+        for _ in range(step.max_iterations):
+            normals = vertex_normals(x, fit.triangles)
+            matches = index.closest(x, options.workers)
+            keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
+            if options.curvature_filter and target_curvature is not None:
+                keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
+            w = options.data_weight * keep.astype(np.float64)
+            plane = matches.face_normals
+            offset = np.einsum("ij,ij->i", x - matches.points, plane)
+            projected = x - offset[:, None] * plane
+            if options.smoothness == "edge_length":
+                direction = fit.g @ x
+                length = np.linalg.norm(direction, axis=1, keepdims=True)
+                direction /= np.where(length > 0, length, 1.0)
+                smooth_rhs = fit.g.T @ (fit.rest_lengths[:, None] * direction)
+            else:
+                smooth_rhs = fit.smooth_rest
+            rhs = w[:, None] * projected + b * smooth_rhs + c * landmark_rhs
+            import scipy.sparse as sp
+
+            matrix = base + sp.diags(w + 1e-9 * (1.0 + b))
+            key = (b, c)
+            changed = (np.count_nonzero(w != factor_weights) / fit.n) if factor_weights is not None else 1.0
+            if factor is None or key != factor_key or changed > options.refactor_fraction:
+                factor, factor_key, factor_weights = _Factor(matrix), key, w
+                x_new = factor.solve(rhs)
+            else:
+                x_new = x + factor.solve(rhs - matrix @ x)
+            move = float(np.sqrt(np.einsum("ij,ij->i", x_new - x, x_new - x).max()))
+            x = x_new
+            iteration += 1
+            residual = float(np.abs(offset[keep]).mean() / face_size) if keep.any() else float("inf")
+            clock.pause()
+            yield RegistrationStep(stage, iteration, x.copy(), residual, fit.level.name, float(keep.mean()))
+            clock.resume(stage)
+            if move < tolerance:
+                break
+    return x, iteration, residual
+
+
+def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio: float = 4.0):
+    """Matches whose Gaussian curvature (unitless: times face size^2) agrees within ``ratio``.
+
+    Flat regions (|K| below 1 / (0.05 face size)^2 on both sides) always agree.
+    """
+    k_template = gaussian_curvature(x, fit.triangles) * face_size ** 2
+    if index.is_points:
+        k_target = target_curvature[np.asarray(index._tree.query(matches.points)[1])]
+    else:
+        corners = index.triangles[matches.triangles]
+        k_target = np.einsum("mk,mk->m", matches.barycentric, target_curvature[corners])
+    flat = 400.0
+    both_flat = (np.abs(k_template) < flat) & (np.abs(k_target) < flat)
+    same_sign = np.sign(k_template) == np.sign(k_target)
+    close = np.abs(k_template) <= ratio * np.abs(k_target) + flat
+    close &= np.abs(k_target) <= ratio * np.abs(k_template) + flat
+    return both_flat | (same_sign & close)
+
+
+# ---------------------------------------------------------------------- the whole registration
+def register_iter(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None):
+    """Fit the template to a target, yielding a :class:`RegistrationStep` per iteration.
+
+    index            : SurfaceIndex of the target (built once; :meth:`SurfaceIndex.from_mesh`)
+    target_landmarks : (k, 3) float  the target's landmarks in ``template.landmark_names`` order
+    template         : faceapp.io.template.Template (coarse and dense levels, upsample matrix)
+    returns          : RegistrationResult (as ``StopIteration.value``; :func:`register` returns it)
+
+    Stages: "rigid" (closed-form similarity on the landmarks, then scaled ICP on the surface),
+    "affine" (global affine fit), "coarse" (coarse level through its schedule), "dense" (the
+    coarse displacement carried to the dense level with ``template.upsample``, then its schedule).
+    """
+    options = options or RegistrationOptions()
+    clock = _Clock()
+    clock.start("rigid")
+    landmarks = as_finite_points(target_landmarks, "target landmarks")
+    coarse, dense = template.coarse, template.dense
+    if len(landmarks) != len(coarse.landmark_triangles):
+        raise ValueError(f"expected {len(coarse.landmark_triangles)} target landmarks, got {len(landmarks)}")
+    face_size = _face_size(landmarks)
+    if face_size <= 0:
+        raise ValueError("the target landmarks are all at one point")
+    coarse_neutral = np.asarray(coarse.neutral, dtype=np.float64)
+    coarse_triangles = np.asarray(coarse.triangles, dtype=np.int64)
+    coarse_normals = vertex_normals(coarse_neutral, coarse_triangles)
+    template_landmarks = coarse.landmark_positions()
+
+    # rigid: closed form on the landmarks, orientation check, scaled ICP on the surface
+    similarity = similarity_from_points(template_landmarks, landmarks)
+    rigid_distance = options.rigid_max_distance * face_size
+    index, flipped = _orient(index, similarity.apply(coarse_neutral), similarity.apply_vectors(coarse_normals),
+                             rigid_distance)
+    clock.pause()
+    yield RegistrationStep("rigid", 0, similarity.apply(coarse_neutral), float("nan"), "coarse")
+    clock.resume("rigid")
+    iterations = {"rigid": 0, "affine": 0, "coarse": 0, "dense": 0}
+    if options.rigid_iterations > 0:
+        similarity, used = scaled_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks,
+                                      landmarks, rigid_distance, options.rigid_iterations,
+                                      options.rigid_max_normal_angle, options.landmark_share,
+                                      tolerance=options.convergence * face_size)
+        iterations["rigid"] = used
+        clock.pause()
+        yield RegistrationStep("rigid", used, similarity.apply(coarse_neutral), float("nan"), "coarse")
+        clock.resume("rigid")
+    clock.pause()
+
+    # affine
+    clock.start("affine")
+    affine = Affine.from_similarity(similarity)
+    if options.affine_iterations > 0:
+        affine, used = affine_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks, landmarks,
+                                  rigid_distance, options.affine_iterations, options.rigid_max_normal_angle,
+                                  options.landmark_share, options.affine_regularization, options.max_stretch,
+                                  tolerance=options.convergence * face_size)
+        iterations["affine"] = used
+        clock.pause()
+        yield RegistrationStep("affine", used, affine.apply(coarse_neutral), float("nan"), "coarse")
+        clock.resume("affine")
+    clock.pause()
+
+    # coarse
+    clock.start("coarse")
+    target_curvature = None
+    if options.curvature_filter and not index.is_points:
+        target_curvature = gaussian_curvature(index.vertices, index.triangles)
+    coarse_rest = affine.apply(coarse_neutral)
+    coarse_fit = _LevelFit(coarse, coarse_rest, options)
+    x_coarse, iterations["coarse"], residual = yield from _fit_level(
+        coarse_fit, coarse_rest.copy(), index, landmarks, options.coarse_schedule, "coarse", options, face_size,
+        clock, target_curvature)
+    clock.pause()
+
+    # dense
+    clock.start("dense")
+    dense_rest = affine.apply(np.asarray(dense.neutral, dtype=np.float64))
+    x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
+    if options.dense and options.dense_schedule:
+        dense_fit = _LevelFit(dense, dense_rest, options)
+        x_dense, iterations["dense"], residual = yield from _fit_level(
+            dense_fit, x_dense, index, landmarks, options.dense_schedule, "dense", options, face_size, clock,
+            target_curvature)
+    clock.pause()
+
+    residuals = np.linalg.norm(dense.landmark_positions(x_dense) - landmarks, axis=1) / face_size
+    totals = clock.totals
+    timings = {"rigid": totals.get("rigid", 0.0), "affine": totals.get("affine", 0.0),
+               "nonrigid_coarse": totals.get("coarse", 0.0), "nonrigid_dense": totals.get("dense", 0.0)}
+    return RegistrationResult(dense=x_dense, coarse=x_coarse, similarity=similarity, affine=affine,
+                              iterations=iterations, timings_s=timings, landmark_residuals=residuals,
+                              face_size=face_size, flipped_normals=flipped, residual=residual)
+
+
+def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,
+             on_step=None) -> RegistrationResult:
+    """Run :func:`register_iter` to the end (calling ``on_step(step)`` per iteration) and return its result."""
+    generator = register_iter(index, target_landmarks, template, options)
+    while True:
+        try:
+            step = next(generator)
+        except StopIteration as stop:
+            return stop.value
+        if on_step is not None:
+            on_step(step)
