@@ -217,6 +217,11 @@ def _read_binary_rows(data: bytes, pos: int, element: PlyElement, order: str, pa
     return columns, pos
 
 
+def _whole(value) -> bool:
+    """True for a finite, non-negative whole number (a list length)."""
+    return bool(np.isfinite(value) and value >= 0 and value == np.floor(value) and value < 2**31)
+
+
 def _read_ascii_element(values: np.ndarray, pos: int, element: PlyElement, path):
     props, count = element.properties, element.count
     remaining = len(values) - pos
@@ -234,7 +239,7 @@ def _read_ascii_element(values: np.ndarray, pos: int, element: PlyElement, path)
             cursor += 1
         else:
             n = values[cursor] if cursor < len(values) else -1
-            if not (n >= 0 and n == int(n)):
+            if not _whole(n):
                 raise MeshFormatError(path, f"PLY element {element.name!r} row 0: bad list length {n!r}")
             layout.append(1 + int(n))
             cursor += 1 + int(n)
@@ -272,7 +277,7 @@ def _read_ascii_element(values: np.ndarray, pos: int, element: PlyElement, path)
             if i in scalars:
                 scalars[i].append(value)
                 continue
-            if not (value >= 0 and value == int(value)):
+            if not _whole(value):
                 raise MeshFormatError(path, f"PLY element {element.name!r} row {row}: bad list length {value!r}")
             n = int(value)
             if pos + n > end:

@@ -18,6 +18,9 @@ from faceapp.errors import EmptyMeshError, FaceIndexError, MeshFormatError, NonF
 #: A polygon whose fan triangles sum to less than this fraction of the squared bounding-box
 #: diagonal has zero area (collinear or coincident corners up to rounding).
 ZERO_AREA_FRACTION = 1e-14
+#: Coordinates beyond this magnitude are refused: no unit system puts a face there, and
+#: squared distances of such values overflow.
+MAX_COORDINATE = 1e18
 
 
 def offsets_from_sizes(sizes) -> np.ndarray:
@@ -53,13 +56,17 @@ def check_face_indices(path, face_vertices, face_offsets, n_vertices: int,
 
 
 def check_finite(path, vertices: np.ndarray, what: str = "vertices") -> None:
-    """Raise NonFiniteCoordinatesError saying how many rows of ``vertices`` are NaN or infinite."""
-    finite = np.isfinite(vertices).all(axis=1)
+    """Raise NonFiniteCoordinatesError saying how many rows of ``vertices`` are NaN, infinite or
+    beyond MAX_COORDINATE (where squared distances overflow)."""
+    with np.errstate(invalid="ignore"):
+        finite = (np.abs(vertices) <= MAX_COORDINATE).all(axis=1)
     if finite.all():
         return
     bad = np.flatnonzero(~finite)
+    huge = np.isfinite(vertices[bad]).all()
+    kind = f"absurdly large (beyond {MAX_COORDINATE:g})" if huge else "NaN or infinite"
     raise NonFiniteCoordinatesError(
-        path, f"{len(bad)} of {len(vertices)} {what} have NaN or infinite coordinates "
+        path, f"{len(bad)} of {len(vertices)} {what} have {kind} coordinates "
               f"(first: {what[:-1] if what.endswith('s') else what} {int(bad[0])})")
 
 
