@@ -10,15 +10,17 @@ Targets and deltas (until the transfer part provides real ones, the lead reruns 
   every shape;
 * the demo target (Demosthenes, resources/demo) with the same kind of deltas for the full
   export job (glb, OBJ+PLY frames, MP4, curves) of the six emotion clips (30 frames at 24 fps);
-* evaluation: 55 shapes on 10k, 50k and 1M vertices, one frame into a preallocated output,
-  with all 55 weights non-zero (worst case) and with the weights of the six emotion clips
-  (2-7 AUs, 4-14 shapes active per frame, as when scrubbing a clip).
+* evaluation: 55 shapes on 10k, 50k (nefertiti) and 1M vertices, one frame into a
+  preallocated output, with every vertex moving in every shape (worst case) and with only a
+  40 % face region moving; all 55 weights non-zero, and the weights of the six emotion clips
+  (2-7 AUs, up to 13 shapes active per frame, as when scrubbing a clip).
 Goals: glb <= 5 s for 50k vertices with all shapes and six clips; evaluation >= 60 fps at 50k.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -34,22 +36,34 @@ from faceapp.io.template import load_template
 from faceapp.pipeline.export import EXPORT_FORMATS, clip_shape_weights, export_animation
 
 
-def patch_deltas(vertices: np.ndarray, k: int, seed: int = 0, dense: bool = False) -> np.ndarray:
-    """(k, N, 3) float32: shape j moves a smooth patch (5-30 % of the vertices) by up to 2 % of the size."""
+def patch_deltas(vertices: np.ndarray, k: int, seed: int = 0, dense: bool = False,
+                 region: float = 1.0) -> np.ndarray:
+    """(k, N, 3) float32 synthetic shape deltas of the right size and sparsity.
+
+    Shape j moves a smooth patch (5-30 % of the vertices of the region) by up to 2 % of the
+    size; the region is the ``region`` fraction of the vertices nearest one point (a face on a
+    whole head: its back, neck and eyeballs never move). ``dense``: every vertex moves in
+    every shape (the worst case).
+    """
     rng = np.random.default_rng(seed)
     size = float(np.linalg.norm(np.ptp(vertices, axis=0)))
     deltas = np.zeros((k, len(vertices), 3), np.float32)
+    inside = np.arange(len(vertices))
+    if region < 1.0:
+        distance = np.linalg.norm(vertices - vertices[rng.integers(len(vertices))], axis=1)
+        inside = np.flatnonzero(distance <= np.quantile(distance, region))
+    points = vertices[inside]
     for j in range(k):
         direction = rng.normal(size=3)
         direction /= np.linalg.norm(direction)
         if dense:
-            weight = 0.5 + 0.5 * np.sin(vertices @ rng.normal(size=3) / size * 6.0)
+            weight = 0.5 + 0.5 * np.sin(points @ rng.normal(size=3) / size * 6.0)
         else:
-            centre = vertices[rng.integers(len(vertices))]
-            distance = np.linalg.norm(vertices - centre, axis=1)
+            centre = points[rng.integers(len(points))]
+            distance = np.linalg.norm(points - centre, axis=1)
             radius = np.quantile(distance, rng.uniform(0.05, 0.30))
             weight = np.clip(1.0 - distance / radius, 0.0, None) ** 2
-        deltas[j] = (0.02 * size * weight)[:, None] * direction
+        deltas[j][inside] = (0.02 * size * weight)[:, None] * direction
     return deltas
 
 
@@ -84,28 +98,30 @@ def bench_glb(rows, mesh, shape_names, animations):
 
 
 def bench_evaluation(rows, shape_names, clip_tracks, nefertiti):
+    rng = np.random.default_rng(2)
+    clip_frames = np.concatenate([w for _, w in clip_tracks.values()])
+    active = (clip_frames != 0).sum(axis=1)
+    all_weights = rng.uniform(0.1, 1.0, len(shape_names))
     for label, n in (("10k", 10_000), ("50k", nefertiti.n_vertices), ("1M", 1_000_000)):
-        rng = np.random.default_rng(2)
         neutral = nefertiti.vertices if n == nefertiti.n_vertices else rng.normal(size=(n, 3))
-        deltas = rng.standard_normal((len(shape_names), n, 3), dtype=np.float32) * 0.01
-        evaluator = BlendshapeEvaluator(neutral, deltas)
-        del deltas
-        out = np.empty((n, 3), np.float32)
-        all_weights = rng.uniform(0.1, 1.0, len(shape_names))
-        repeats = 5 if n >= 1_000_000 else 40
-        dense = time_best(lambda: evaluator.frame(all_weights, out=out), repeats)
-        clip_frames = np.concatenate([w for _, w in clip_tracks.values()])
-        active = (clip_frames != 0).sum(axis=1)
-        step = max(1, len(clip_frames) // (20 if n >= 1_000_000 else 180))
-        start = time.perf_counter()
-        for row in clip_frames[::step]:
-            evaluator.frame(row, out=out)
-        per_frame = (time.perf_counter() - start) / len(clip_frames[::step])
-        rows.append((f"evaluate one frame, {label} vertices, all {len(shape_names)} shapes active",
-                     f"{1 / dense:.0f} fps", f"{dense * 1e3:.2f} ms/frame" + ("; goal >= 60 fps" if label == "50k" else "")))
-        rows.append((f"evaluate one frame, {label} vertices, emotion clips ({active.min()}-{active.max()} shapes active)",
-                     f"{1 / per_frame:.0f} fps", f"{per_frame * 1e3:.2f} ms/frame"))
-        del evaluator
+        for case, kwargs in (("every vertex moves", dict(dense=True)),
+                             ("a face region of 40 % moves", dict(region=0.4))):
+            evaluator = BlendshapeEvaluator(neutral, patch_deltas(neutral, len(shape_names), seed=5, **kwargs))
+            out = np.empty((n, 3), np.float32)
+            repeats = 5 if n >= 1_000_000 else 40
+            dense = time_best(lambda: evaluator.frame(all_weights, out=out), repeats)
+            step = max(1, len(clip_frames) // (20 if n >= 1_000_000 else 180))
+            start = time.perf_counter()
+            for row in clip_frames[::step]:
+                evaluator.frame(row, out=out)
+            per_frame = (time.perf_counter() - start) / len(clip_frames[::step])
+            goal = "; goal >= 60 fps" if label == "50k" else ""
+            rows.append((f"evaluate a frame, {label} vertices, {case}, all {len(shape_names)} shapes active",
+                         f"{1 / dense:.0f} fps", f"{dense * 1e3:.2f} ms/frame{goal}"))
+            rows.append((f"evaluate a frame, {label} vertices, {case}, emotion clips "
+                         f"({active.min()}-{active.max()} shapes active)",
+                         f"{1 / per_frame:.0f} fps", f"{per_frame * 1e3:.2f} ms/frame{goal}"))
+            del evaluator
 
 
 def bench_demo(rows, shape_names, quick: bool):
@@ -135,6 +151,9 @@ def main(argv=None) -> int:
     bench_glb(rows, nefertiti, shape_names, tracks)
     bench_evaluation(rows, shape_names, tracks, nefertiti)
     bench_demo(rows, shape_names, args.quick)
+    load = os.getloadavg()
+    rows.append(("machine load average over 1 / 5 / 15 minutes (cores: %d)" % os.cpu_count(),
+                 f"{load[0]:.1f}", f"{load[1]:.1f} / {load[2]:.1f}; figures are noisy when this exceeds the cores"))
     width = max(len(r[0]) for r in rows)
     print(f"{'measurement':<{width}}  {'result':>10}  notes")
     for what, result, notes in rows:

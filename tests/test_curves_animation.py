@@ -29,7 +29,7 @@ def test_indirect_frame_is_neutral_plus_weighted_deltas(face):
     rng = np.random.default_rng(1)
     scale = np.abs(mesh.vertices).max()
     for weights in (rng.uniform(0, 1, len(names)),                    # dense: one sgemv
-                    np.where(np.arange(len(names)) % 4 == 1, 0.7, 0.0),  # sparse: a few saxpy
+                    np.where(np.arange(len(names)) % 4 == 1, 0.7, 0.0),  # sparse: a weighted sum of a few rows
                     np.zeros(len(names))):
         frame = evaluator.frame(weights)
         assert frame.dtype == np.float32 and frame.shape == mesh.vertices.shape
@@ -37,12 +37,37 @@ def test_indirect_frame_is_neutral_plus_weighted_deltas(face):
     assert np.array_equal(evaluator.frame(np.zeros(len(names))), mesh.vertices.astype(np.float32))
 
 
+@pytest.mark.parametrize("layout", ["static tail", "shuffled"])
+def test_vertices_no_shape_moves_keep_the_neutral(face, layout):
+    """A head whose back never moves: the evaluator keeps only the moving rows, same result."""
+    mesh, names, deltas = face
+    rng = np.random.default_rng(7)
+    extra = rng.normal(size=(2 * mesh.n_vertices, 3)) * 10
+    neutral = np.concatenate([mesh.vertices, extra])
+    all_deltas = np.concatenate([deltas, np.zeros((len(names), len(extra), 3))], axis=1)
+    if layout == "shuffled":
+        order = rng.permutation(len(neutral))
+        neutral, all_deltas = neutral[order], all_deltas[:, order]
+    evaluator = BlendshapeEvaluator(neutral, all_deltas)
+    assert evaluator.n_moving <= mesh.n_vertices < len(neutral)
+    scale = np.abs(neutral).max()
+    for weights in (rng.uniform(0, 1, len(names)), np.where(np.arange(len(names)) == 3, 0.8, 0.0)):
+        frame = evaluator.frame(weights)
+        assert np.abs(frame - _reference(neutral, all_deltas, weights)).max() <= 4e-6 * scale
+    weights = rng.uniform(0, 1, (4, len(names)))
+    many = evaluator.frames(weights)
+    for i in range(4):
+        assert np.abs(many[i] - evaluator.frame(weights[i])).max() <= 4e-6 * scale
+    static = np.flatnonzero(~np.any(all_deltas != 0, axis=(0, 2)))
+    assert np.array_equal(many[:, static], np.broadcast_to(neutral[static].astype(np.float32), many[:, static].shape))
+
+
 def test_sparse_and_dense_paths_agree(face):
     mesh, names, deltas = face
     evaluator = BlendshapeEvaluator(mesh.vertices, deltas)
     weights = np.zeros(len(names))
     weights[[1, 6]] = [0.3, 0.9]
-    sparse = evaluator.frame(weights)            # 2 of 10 active: saxpy path (at most a third)
+    sparse = evaluator.frame(weights)            # 2 of 10 active: row-sum path (at most a third)
     weights_dense = weights.copy()
     weights_dense[weights_dense == 0] = 1e-30    # all active: sgemv path, same values
     dense = evaluator.frame(weights_dense)

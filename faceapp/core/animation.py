@@ -4,10 +4,10 @@ Two modes, as in the paper (SPEC section 4):
 
 * **indirect** (the default): every shape is transferred to the target once, giving deltas
   ``D_k`` (k, N, 3); a frame is ``neutral + sum_k w_k D_k``. :class:`BlendshapeEvaluator`
-  keeps the deltas as one C-contiguous (k, 3N) float32 matrix, so a frame is one BLAS
-  matrix-vector product (``sgemv``) into a preallocated output, or, when only a few weights
-  are non-zero (a clip drives 2-7 AUs of 30-55 shapes), a few in-place ``saxpy`` calls over
-  just those rows. Many frames at once are one ``sgemm``.
+  keeps the deltas as one C-contiguous (k, 3S) float32 matrix over the S vertices that move
+  at all, so a frame is one BLAS matrix-vector product (``sgemv``) into a preallocated
+  output, or, when only a few weights are non-zero (a clip drives 2-7 AUs of 30-55 shapes),
+  a weighted sum of just those rows. Many frames at once are one ``sgemm``.
 * **direct**: every frame's *source* deformation ``sum_k w_k delta_k`` (n, 3) is built on the
   source (template) and handed to a per-frame transfer callable
   ``frame_transfer(source_deltas (n, 3)) -> target_deltas (N, 3)``, the deformation
@@ -25,7 +25,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
 import numpy as np
-from scipy.linalg import blas
 
 from faceapp.core.types import FloatArray, as_finite_points
 from faceapp.errors import EmotionSetError
@@ -34,6 +33,8 @@ FrameTransfer = Callable[[np.ndarray], np.ndarray]
 """``frame_transfer(source_deltas (n, 3) float) -> target_deltas (N, 3) float`` for one frame."""
 
 MODES = ("indirect", "direct")
+#: below this fraction of moving vertices, the evaluator keeps only their rows
+SUPPORT_FRACTION = 0.8
 
 
 class FrameEvaluator(Protocol):
@@ -77,7 +78,12 @@ class BlendshapeEvaluator:
     """Indirect mode: ``neutral + sum_k w_k D_k`` on the target, one BLAS call per frame.
 
     neutral : (N, 3) float  target neutral positions (its own vertex order)
-    deltas  : (k, N, 3) float  one target delta per shape (copied once into a (k, 3N) float32 matrix)
+    deltas  : (k, N, 3) float  one target delta per shape
+
+    The deltas are copied once into a (k, 3S) float32 matrix over the S vertices that some
+    shape moves (a whole head's back, neck and eyeballs do not follow the face: on such targets
+    a frame costs a fraction of the full product); the other vertices keep the neutral.
+    Evaluation allocates nothing shared, so one evaluator may serve several threads.
     """
 
     def __init__(self, neutral, deltas):
@@ -85,7 +91,18 @@ class BlendshapeEvaluator:
         deltas = _as_deltas(deltas, len(neutral), "deltas")
         self.neutral = np.ascontiguousarray(neutral, dtype=np.float32)
         self._neutral_flat = self.neutral.reshape(-1)
-        self._basis = np.ascontiguousarray(deltas.reshape(len(deltas), -1), dtype=np.float32)
+        n = len(neutral)
+        moving = np.flatnonzero(np.any(deltas != 0, axis=(0, 2))) if len(deltas) else np.zeros(0, np.int64)
+        if len(moving) > SUPPORT_FRACTION * n:
+            self._support = slice(None)
+            self._basis = np.ascontiguousarray(deltas.reshape(len(deltas), -1), dtype=np.float32)
+        else:
+            if len(moving) and moving[-1] - moving[0] + 1 == len(moving):  # one run: a view, no gather
+                self._support = slice(3 * int(moving[0]), 3 * int(moving[-1]) + 3)
+            else:
+                self._support = (3 * moving[:, None] + np.arange(3)).ravel()
+            self._basis = np.ascontiguousarray(deltas[:, moving].reshape(len(deltas), -1), dtype=np.float32)
+        self.n_moving = int(len(moving))
 
     @property
     def n_shapes(self) -> int:
@@ -95,10 +112,23 @@ class BlendshapeEvaluator:
     def n_vertices(self) -> int:
         return int(self.neutral.shape[0])
 
-    @property
-    def basis(self) -> np.ndarray:
-        """(k, 3N) float32: the deltas as stored (row k is shape k's delta, flattened x, y, z)."""
-        return self._basis
+    def _moving_part(self, w: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``w @ basis`` (3S,) written into ``out``: sgemv, or a weighted sum of the few active rows."""
+        active = np.flatnonzero(w)
+        if 3 * len(active) <= self.n_shapes:
+            # few active rows: out = sum_j w_j row_j in single-threaded numpy passes (measured:
+            # BLAS saxpy threads stall badly on a busy machine; sgemv would read every row)
+            if len(active) == 0:
+                out[:] = 0.0
+                return out
+            np.multiply(self._basis[active[0]], w[active[0]], out=out)
+            scratch = np.empty_like(out) if len(active) > 1 else None
+            for j in active[1:]:
+                np.multiply(self._basis[j], w[j], out=scratch)
+                out += scratch
+        else:
+            np.dot(w, self._basis, out=out)
+        return out
 
     def frame(self, weights, out=None) -> np.ndarray:
         """One frame's positions.
@@ -113,16 +143,14 @@ class BlendshapeEvaluator:
         elif out.shape != self.neutral.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError(f"out must be a C-contiguous float32 array of shape {self.neutral.shape}")
         flat = out.reshape(-1)
-        active = np.flatnonzero(w)
-        if 3 * len(active) <= self.n_shapes:
-            # few active shapes: copy the neutral, then y += w_j * D_j in place for each of them
-            # (each saxpy streams a basis row and the output twice; sgemv streams every row once)
-            np.copyto(flat, self._neutral_flat)
-            for j in active:
-                blas.saxpy(self._basis[j], flat, a=float(w[j]))
-        else:
-            np.dot(w, self._basis, out=flat)
+        if isinstance(self._support, slice) and self._support == slice(None):
+            self._moving_part(w, flat)
             flat += self._neutral_flat
+            return out
+        np.copyto(flat, self._neutral_flat)
+        if self._basis.shape[1]:
+            moving = self._moving_part(w, np.empty(self._basis.shape[1], np.float32))
+            flat[self._support] += moving
         return out
 
     def frames(self, weights) -> np.ndarray:
@@ -132,8 +160,12 @@ class BlendshapeEvaluator:
         returns : (f, N, 3) float32
         """
         w = _as_weights(weights, self.n_shapes, 2)
-        out = w @ self._basis
-        out += self._neutral_flat
+        moving = w @ self._basis
+        if isinstance(self._support, slice) and self._support == slice(None):
+            moving += self._neutral_flat
+            return moving.reshape(len(w), self.n_vertices, 3)
+        out = np.repeat(self._neutral_flat[None], len(w), axis=0)
+        out[:, self._support] += moving
         return out.reshape(len(w), self.n_vertices, 3)
 
 
