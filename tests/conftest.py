@@ -18,6 +18,7 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -80,3 +81,11 @@ def make_file(tmp_path):
         return path
 
     return make
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Let Qt background workers (GUI tests) finish before the interpreter shuts down."""
+    if "PySide6.QtCore" in sys.modules:
+        from PySide6.QtCore import QThreadPool
+
+        QThreadPool.globalInstance().waitForDone(120000)

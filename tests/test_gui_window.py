@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QMimeData, QPointF, Qt, QTimer, QUrl
+from PySide6.QtCore import QMimeData, QPointF, Qt, QThreadPool, QTimer, QUrl
 from PySide6.QtGui import QDragEnterEvent, QDropEvent, QImage
 from PySide6.QtWidgets import QApplication, QMessageBox
 
@@ -22,6 +22,8 @@ def window(qtbot):
     qtbot.waitExposed(win)
     yield win
     win.close()
+    # the window's background workers (target description) finish before the next test
+    assert QThreadPool.globalInstance().waitForDone(120000)
 
 
 def viewport_image(win) -> np.ndarray:
