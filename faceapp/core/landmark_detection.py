@@ -355,9 +355,9 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
 
 
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
-                 min_quality: float = 0.3, good_enough: float = 0.8, max_turn_degrees: float = 50.0,
+                 min_quality: float = 0.3, good_enough: float = 0.6, max_turn_degrees: float = 50.0,
                  max_jump: float = 0.08, max_views: int = 60,
-                 jitter_degrees: float = 10.0) -> DetectionResult:
+                 jitter_degrees: float = 10.0, search_size: int | None = None) -> DetectionResult:
     """Find the most frontal confident face view of a target and read the detector's points off it.
 
     1. whole-object views (:func:`candidate_views`: world axes, then principal axes, four up
@@ -375,11 +375,15 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     vertices  : (n, 3) float the target's vertices (for framing and principal axes)
     surface   : SurfaceIndex of the target
     canonical : (p, 3) float the detector's canonical face
+    size      : image size of the refined and consensus views (pixels)
+    search_size : image size of the whole-object search views (default ``size``; the face
+                detector sees 128 x 128 anyway, so smaller renders cost less for the same result)
     Raises NoFaceFoundError when no view reaches ``min_quality``.
     """
     canonical = as_points(canonical, "canonical")
     center, radius, frame_radius = frame_target(vertices)
-    pixel = 2.2 * frame_radius / size
+    search_size = int(search_size or size)
+    pixel = 2.2 * frame_radius / search_size
     distance = 1.5 * radius
     log: list[str] = []
     best: tuple[ViewEstimate, ViewEstimate | None] | None = None
@@ -388,7 +392,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     for forward, up in candidate_views(vertices):
         if views >= max_views:
             break
-        view = OrthoView.looking(center, forward, up, pixel, size, distance)
+        view = OrthoView.looking(center, forward, up, pixel, search_size, distance)
         views += 1
         observation = observer(view)
         if observation is None:
@@ -460,7 +464,7 @@ def view_consensus(observer: Observer, estimate: ViewEstimate, surface, canonica
     masked = np.where(np.stack(visible)[..., None], stack, np.nan)
     merged = np.nanmedian(masked, axis=0)
     matches = surface.closest(merged)
-    spread = np.nanmedian(np.linalg.norm(masked - matches.points, axis=2), axis=0) / estimate.face_size
+    spread = np.nanmedian(np.linalg.norm(masked - merged, axis=2), axis=0) / estimate.face_size
     return matches.points, matches.normals, spread, used
 
 

@@ -69,12 +69,26 @@ class ViewRenderer:
     """Renders one target (mesh or point cloud) from many orthographic views.
 
     mesh : the target; polygons are drawn fan-triangulated, a point cloud as splats.
-    size : image width = height in pixels (every view given to :meth:`render` must match).
+    size : the initial image size in pixels; each view is rendered at its own (square) size.
+
+    Large targets are drawn at the detail a view needs (software OpenGL spends its time per
+    triangle): whole-object views of a mesh above ``PROXY_ABOVE`` triangles (a cloud above
+    as many points) draw a quadric-clustered proxy (a random subset for a cloud); views
+    zoomed onto part of the object draw only the full-resolution elements within the view's
+    width of its centre (the face and what surrounds it; the depth buffer still comes from
+    the real surface there).
     """
 
+    PROXY_ABOVE = 150_000
+    LOCAL_ABOVE = 20_000
+
     def __init__(self, mesh: Mesh, size: int = 320, color=SKIN_COLOR):
+        from scipy.spatial import cKDTree
+
         pv = _import_pyvista()
         self.size = int(size)
+        self._pv = pv
+        self._color = color
         self._plotter = pv.Plotter(off_screen=True, window_size=(self.size, self.size))
         self._plotter.set_background("black")
         self._plotter.remove_all_lights()
@@ -82,32 +96,109 @@ class ViewRenderer:
             light = pv.Light(position=position, focal_point=(0, 0, 0), intensity=intensity,
                              light_type="camera light")
             self._plotter.add_light(light)
-        self._spacing = 0.0
-        if mesh.is_points:
-            # flat splats lit by the points' own (file or PCA) normals read as a smooth surface
-            self._spacing = point_spacing(mesh.vertices)
-            data = pv.PolyData(mesh.vertices)
-            data.point_data["Normals"] = mesh.vertex_normal_estimate
-            data.GetPointData().SetActiveNormals("Normals")
-            self._actor = self._plotter.add_mesh(data, color=color, style="points", point_size=4,
-                                                 render_points_as_spheres=False, smooth_shading=True, ambient=_AMBIENT,
-                                                 diffuse=0.85, specular=0.05, lighting=True)
-        else:
-            triangles = mesh.triangles
-            cells = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
-            data = pv.PolyData(mesh.vertices, cells)
-            data = data.compute_normals(cell_normals=False, point_normals=True, split_vertices=False,
-                                        consistent_normals=False, auto_orient_normals=False)
-            self._actor = self._plotter.add_mesh(data, color=color, smooth_shading=True, ambient=_AMBIENT,
-                                                 diffuse=0.85, specular=0.05)
         self._plotter.renderer.SetTwoSidedLighting(True)
         self._camera = self._plotter.camera
         self._camera.parallel_projection = True
+        self._points = mesh.is_points
+        self._vertices = mesh.vertices
+        self._normals = mesh.vertex_normal_estimate
+        if self._points:
+            self._elements = np.arange(mesh.n_vertices)[:, None]
+            centres = mesh.vertices
+            self._spacing = point_spacing(mesh.vertices)
+        else:
+            self._elements = mesh.triangles
+            centres = mesh.vertices[self._elements].mean(axis=1) if len(self._elements) else np.zeros((0, 3))
+            self._spacing = 0.0
+        self._centres = cKDTree(centres) if len(self._elements) > self.LOCAL_ABOVE else None
+        self._diameter = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) if mesh.n_vertices else 0.0
+        self._actors: dict[str, tuple] = {}        # level -> (actor, point spacing)
+        self._local_key = None
+        self._actors["full"] = self._add(np.arange(len(self._elements)), self._spacing)
+        self._shown = "full"
 
+    # ------------------------------------------------------------------ levels of detail
+    def _add(self, which, spacing: float):
+        """An actor drawing elements ``which`` (triangles, or points of a cloud)."""
+        pv = self._pv
+        if self._points:
+            data = pv.PolyData(self._vertices[which])
+            data.point_data["Normals"] = self._normals[which]
+            data.GetPointData().SetActiveNormals("Normals")
+            # flat splats lit by the points' own (file or PCA) normals read as a smooth surface
+            actor = self._plotter.add_mesh(data, color=self._color, style="points", point_size=4,
+                                           render_points_as_spheres=False, smooth_shading=True, ambient=_AMBIENT,
+                                           diffuse=0.85, specular=0.05, lighting=True)
+        else:
+            triangles = self._elements[which]
+            used, compact = np.unique(triangles, return_inverse=True)
+            cells = np.hstack([np.full((len(triangles), 1), 3), compact.reshape(-1, 3)]).ravel()
+            data = pv.PolyData(self._vertices[used], cells)
+            data.point_data["Normals"] = self._normals[used]
+            data.GetPointData().SetActiveNormals("Normals")
+            actor = self._plotter.add_mesh(data, color=self._color, smooth_shading=True, ambient=_AMBIENT,
+                                           diffuse=0.85, specular=0.05)
+        return actor, spacing
+
+    def _proxy(self):
+        if "proxy" not in self._actors:
+            count = len(self._elements)
+            if self._points:
+                which = np.random.default_rng(0).choice(count, self.PROXY_ABOVE, replace=False)
+                self._actors["proxy"] = self._add(which, self._spacing * np.sqrt(count / self.PROXY_ABOVE))
+            else:
+                self._actors["proxy"] = (self._clustered_proxy(), 0.0)
+        return "proxy"
+
+    def _clustered_proxy(self):
+        """A quadric-clustered copy of a big mesh (about PROXY_ABOVE / 2 triangles)."""
+        from vtkmodules.vtkFiltersCore import vtkQuadricClustering
+
+        pv = self._pv
+        cells = np.hstack([np.full((len(self._elements), 1), 3), self._elements]).ravel()
+        full = pv.PolyData(self._vertices, cells)
+        divisions = int(np.clip(np.sqrt(self.PROXY_ABOVE / 2.0) * 1.2, 32, 512))
+        cluster = vtkQuadricClustering()
+        cluster.SetInputData(full)
+        cluster.SetNumberOfXDivisions(divisions)
+        cluster.SetNumberOfYDivisions(divisions)
+        cluster.SetNumberOfZDivisions(divisions)
+        cluster.Update()
+        data = pv.wrap(cluster.GetOutput()).compute_normals(cell_normals=False, point_normals=True,
+                                                            split_vertices=False, consistent_normals=False,
+                                                            auto_orient_normals=False)
+        return self._plotter.add_mesh(data, color=self._color, smooth_shading=True, ambient=_AMBIENT,
+                                      diffuse=0.85, specular=0.05)
+
+    def _level_for(self, view: OrthoView) -> str:
+        extent = view.pixel_size * view.width
+        if self._centres is not None and extent < 0.6 * self._diameter:
+            key = (tuple(np.round(view.center / (0.05 * extent)).astype(int)), round(float(np.log(extent)), 1))
+            if key != self._local_key:
+                if "local" in self._actors:
+                    self._plotter.remove_actor(self._actors.pop("local")[0])
+                which = np.asarray(self._centres.query_ball_point(view.center, extent), dtype=np.int64)
+                if len(which) == 0:
+                    return "full"
+                self._actors["local"] = self._add(which, self._spacing)
+                self._local_key = key
+            return "local"
+        if len(self._elements) > self.PROXY_ABOVE:
+            return self._proxy()
+        return "full"
+
+    # ------------------------------------------------------------------ rendering
     def render(self, view: OrthoView) -> tuple[np.ndarray, np.ndarray]:
         """Render ``view``; returns ((size, size, 3) uint8 RGB, (size, size) float depth, NaN = empty)."""
-        if view.width != self.size or view.height != self.size:
-            raise ValueError(f"view is {view.width}x{view.height}, renderer is {self.size}x{self.size}")
+        if view.width != view.height or not 16 <= view.width <= 4096:
+            raise ValueError(f"views must be square, 16 to 4096 pixels; got {view.width}x{view.height}")
+        window = self._plotter.render_window
+        if tuple(window.GetSize()) != (view.width, view.height):
+            window.SetSize(view.width, view.height)
+        level = self._level_for(view)
+        for name, (actor, _) in self._actors.items():
+            actor.SetVisibility(name == level)
+        actor, spacing = self._actors[level]
         camera = self._camera
         camera.focal_point = tuple(view.center)
         camera.position = tuple(view.camera_position)
@@ -115,9 +206,8 @@ class ViewRenderer:
         camera.parallel_scale = 0.5 * view.height * view.pixel_size
         near, far = view.clip
         camera.clipping_range = (near, far)
-        if self._spacing > 0:
-            self._actor.prop.point_size = float(np.clip(2.0 * self._spacing / view.pixel_size, 1.0, 40.0))
-        window = self._plotter.render_window
+        if spacing > 0:
+            actor.prop.point_size = float(np.clip(2.0 * spacing / view.pixel_size, 1.0, 40.0))
         window.Render()
         image = _read_buffer(window, depth=False)[..., :3].astype(np.uint8)
         zbuffer = _read_buffer(window, depth=True)[..., 0].astype(np.float64)

@@ -29,6 +29,7 @@ from faceapp.core.mesh import Mesh
 SOURCE_DETECTOR = "detector"
 CHECK_BELOW = 0.5
 DEFAULT_SIZE = 320
+SEARCH_SIZE = 224
 
 __all__ = ["LandmarkProposal", "NoFaceFoundError", "detector_observer", "landmark_map_for_template",
            "propose_landmarks"]
@@ -151,7 +152,8 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
             renderer = ViewRenderer(mesh, size=size)
             observer = detector_observer(renderer, load_face_landmarker(model_dir))
         try:
-            detection = search_views(observer, mesh.vertices, surface, canonical, size=size)
+            detection = search_views(observer, mesh.vertices, surface, canonical, size=size,
+                                     search_size=min(size, SEARCH_SIZE))
         except NoFaceFoundError as error:
             if fallback is None:
                 raise
