@@ -8,8 +8,8 @@ anisotropic triangles unrelated to the ICT quads) or sampled as a noisy point cl
 outliers, then moved to other units and orientations or stretched and sheared.
 
 Because the identity shares the ICT vertex order, the true position of every template vertex
-is known: its ICT embedding (``level.ict_triangles`` / ``level.ict_barycentric``, defined on
-the fan triangulation of the ICT face polygons) evaluated on the identity's own mesh, then the
+is known: its ICT embedding (``TemplateLevel.sample_ict``) evaluated on the identity's own
+mesh, then the
 case's transform. The true 44 landmarks are the identity's vertices at
 ``template.landmark_ict_vertices``; the ``lmnoise`` cases give the registration landmarks
 perturbed by about 1% of the face size, as a person would place them.
@@ -88,13 +88,6 @@ def ict_model() -> tuple[Mesh, np.ndarray]:
     return neutral, modes
 
 
-@functools.lru_cache(maxsize=1)
-def ict_face_triangles() -> np.ndarray:
-    """(t, 3) int: fan triangulation of the ICT face polygons (the templates' ICT embedding)."""
-    neutral, _ = ict_model()
-    return _head_mesh(neutral.vertices).triangles
-
-
 def _head_mesh(vertices) -> Mesh:
     """The face + head-and-neck part of an ICT-topology vertex array."""
     neutral, _ = ict_model()
@@ -121,14 +114,9 @@ def face(name: str) -> Face:
 def true_template_positions(template, vertices) -> dict:
     """Every template level's vertices embedded on an ICT-topology face: {"coarse", "dense"}.
 
-    vertices : (>= 11248, 3) float ICT-ordered vertices of the face
+    vertices : (>= 6706, 3) float ICT-ordered vertices of the face
     """
-    tris = ict_face_triangles()
-    out = {}
-    for level in (template.coarse, template.dense):
-        corners = np.asarray(vertices)[tris[level.ict_triangles]]
-        out[level.name] = np.einsum("nk,nkd->nd", level.ict_barycentric, corners)
-    return out
+    return {level.name: level.sample_ict(vertices) for level in (template.coarse, template.dense)}
 
 
 # ---------------------------------------------------------------------- target geometry

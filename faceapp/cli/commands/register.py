@@ -1,0 +1,77 @@
+"""``faceapp register TARGET --landmarks LM.json --out DIR``: fit the template to a face.
+
+Rigid stage (landmark similarity, scaled ICP, global affine), then coarse-to-fine non-rigid
+fitting (:mod:`faceapp.pipeline.register`). Writes into DIR: ``conformed.ply`` (the dense
+template conformed to the target, template vertex order), ``conformed_coarse.ply``,
+``template_neutral.ply`` (the template's own neutral, same vertex order), ``fit_error.npy``
+(per conformed vertex: distance to the target, target units) and ``report.json`` (target,
+registration: iterations, fit error as fractions of face size, flipped triangles, status,
+warnings; timings). Exit code 0 also for a fit flagged ``"status": "failed"`` (the report and
+the printed summary say why); 1 for input it refuses (with the reason).
+"""
+
+from __future__ import annotations
+
+NAME = "register"
+HELP = "fit the template to a target face (rigid + coarse-to-fine non-rigid); writes PLYs and report.json"
+ORDER = 40
+
+
+def configure(parser) -> None:
+    parser.add_argument("target", metavar="TARGET", help="mesh or point cloud file")
+    parser.add_argument("--landmarks", "-l", required=True, metavar="LM.json",
+                        help="the target's 44 landmarks (faceapp landmark file)")
+    parser.add_argument("--out", "-o", required=True, metavar="DIR", help="folder to write the results into")
+    parser.add_argument("--log", action="store_true", help="print one line per iteration")
+    parser.add_argument("--smoothness", choices=("bending", "membrane", "edge_length"), default=None,
+                        help="smoothness term (default: bending)")
+    parser.add_argument("--coarse-only", action="store_true", help="skip the dense level")
+    parser.add_argument("--json", action="store_true", help="print the report instead of a summary")
+
+
+def run(args) -> int:
+    import json
+    import time
+    from dataclasses import replace
+
+    from faceapp.core.nonrigid import RegistrationOptions
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.io.template import load_template
+    from faceapp.pipeline.register import run_registration, write_registration
+
+    started = time.perf_counter()
+    template = load_template()
+    loaded = load_mesh(args.target)
+    landmarks = read_landmarks(args.landmarks, known_names=template.landmark_names)
+    load_seconds = time.perf_counter() - started
+    options = RegistrationOptions()
+    if args.smoothness:
+        options = replace(options, smoothness=args.smoothness)
+    if args.coarse_only:
+        options = replace(options, dense=False)
+
+    def log(step):
+        residual = "-" if step.residual != step.residual else f"{100 * step.residual:.3f}%"
+        print(f"{step.stage:6s} {step.level:6s} iteration {step.iteration:3d}  residual {residual:>8s}  "
+              f"matched {100 * step.matched:5.1f}%", flush=True)
+
+    registration = run_registration(loaded, landmarks, options, template, on_step=log if args.log else None,
+                                    load_seconds=load_seconds, landmarks_path=args.landmarks)
+    write_registration(args.out, registration, template)
+    report = registration.report
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    reg = report["registration"]
+    fit = reg["fit_error"]
+    t = report["timings_s"]
+    print(f"{args.out}: {reg['status']}: fit error mean {100 * fit['mean']:.3f}% p95 {100 * fit['p95']:.3f}% "
+          f"max {100 * fit['max']:.2f}% of face size, {reg['flipped_triangles']} flipped triangles, "
+          f"{t['total']:.2f} s (rigid {t['rigid']:.2f}, coarse {t['nonrigid_coarse']:.2f}, "
+          f"dense {t['nonrigid_dense']:.2f})")
+    if reg["failure"]:
+        print(f"failed: {reg['failure']}")
+    for warning in reg["warnings"]:
+        print(f"warning: {warning}")
+    return 0

@@ -1,0 +1,321 @@
+"""Pipeline stage: fit the template to a target face (what ``faceapp register`` and the GUI drive).
+
+:func:`register_target` validates the input, then runs :func:`faceapp.core.nonrigid.register_iter`
+and measures the result. It is a generator: every iteration yields a
+:class:`faceapp.core.nonrigid.RegistrationStep` (cheap; ``vertices`` is a fresh copy), and the
+generator returns a :class:`TargetRegistration` (``StopIteration.value``); abandoning it between
+yields (``close()``) cancels. :func:`run_registration` drains it; :func:`write_registration`
+writes the conformed template, the template's own neutral (same vertex order, both PLY), the
+per-vertex errors and ``report.json``.
+
+Bad input never gives a silent garbage fit:
+
+- :class:`faceapp.errors.RegistrationError` for fewer than the 44 template landmarks (naming
+  the missing ones), coincident or collinear landmarks, landmarks far off the target surface
+  (naming them), a target far smaller than its landmarks span, an empty target;
+- a warning in the report for milder problems (a few landmarks somewhat off the surface,
+  landmarks that fit the template's layout badly, low coverage);
+- ``"status": "failed"`` when the fit error is far beyond a normal fit's (not a face, wrong
+  landmarks), with the reason in ``"failure"``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from faceapp.errors import RegistrationError
+
+REPORT_NAME = "report.json"
+REPORT_FORMAT = "faceapp-registration-report"
+REPORT_VERSION = 1
+CONFORMED_NAME = "conformed.ply"
+CONFORMED_COARSE_NAME = "conformed_coarse.ply"
+TEMPLATE_NAME = "template_neutral.ply"
+ERRORS_NAME = "fit_error.npy"
+
+#: two landmarks closer than this fraction of the face size are coincident
+COINCIDENT = 1e-3
+#: the landmarks' second principal spread below this fraction of the first: collinear
+COLLINEAR = 0.02
+#: a landmark farther than this fraction of the face size from the target surface is an error
+OFF_SURFACE_ERROR = 0.08
+#: ... and farther than this a warning
+OFF_SURFACE_WARNING = 0.02
+#: the target's bounding-box diagonal below this fraction of the face size: far too small
+TARGET_TOO_SMALL = 0.5
+#: a landmark-only affine fit leaving an RMS residual above this fraction of the face size:
+#: the landmarks do not have the template's layout (mislabelled, mirrored, not a face)
+LAYOUT_WARNING = 0.08
+#: fit-error thresholds (fractions of face size) past which a registration is "failed";
+#: normal fits measure a mean of 0.02-0.3% and a p95 below 1%
+FAILED_MEAN = 0.01
+FAILED_P95 = 0.04
+#: fewer template vertices than this fraction matched on the target: "failed"
+FAILED_COVERAGE = 0.3
+
+
+@dataclass(frozen=True, eq=False)
+class TargetRegistration:
+    """A finished registration of one target, with its measurements.
+
+    result           : the core :class:`faceapp.core.nonrigid.RegistrationResult`
+    template_errors  : (n_dense,) float  distance of every conformed dense vertex to the target
+                       (target units; for a point cloud, to the plane of its nearest point)
+    covered          : (n_dense,) bool   the vertex's closest target point is not on the target's boundary
+    report           : the JSON-ready report (what report.json holds)
+    """
+
+    result: object
+    template_errors: np.ndarray
+    covered: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    @property
+    def status(self) -> str:
+        return self.report["registration"]["status"]
+
+
+# ---------------------------------------------------------------------- validation
+def landmark_positions_for(landmarks, template) -> np.ndarray:
+    """(44, 3) float: the landmark positions in template order; RegistrationError names any missing."""
+    names = tuple(template.landmark_names)
+    missing = landmarks.missing(names)
+    if missing:
+        shown = ", ".join(missing[:12]) + (f" and {len(missing) - 12} more" if len(missing) > 12 else "")
+        raise RegistrationError(f"{len(missing)} of the {len(names)} landmarks are missing: {shown}")
+    return landmarks.as_array(names)
+
+
+def check_landmark_layout(positions: np.ndarray, names) -> None:
+    """RegistrationError for coincident or collinear landmarks."""
+    from scipy.spatial.distance import pdist, squareform
+
+    size = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
+    if size <= 0:
+        raise RegistrationError("all landmarks are at one point")
+    distance = squareform(pdist(positions))
+    np.fill_diagonal(distance, np.inf)
+    i, j = np.nonzero(np.triu(distance < COINCIDENT * size))
+    if len(i):
+        pairs = ", ".join(f"{names[a]} = {names[b]}" for a, b in list(zip(i, j))[:6])
+        raise RegistrationError(f"{len(i)} pair(s) of landmarks are at the same place: {pairs}")
+    spread = np.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+    if spread[1] < COLLINEAR * spread[0]:
+        raise RegistrationError("the landmarks lie on one line: they cannot orient the template")
+
+
+def check_target(mesh, positions: np.ndarray, names, index) -> list[str]:
+    """RegistrationError for a target far too small or landmarks far off its surface; returns warnings."""
+    size = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
+    if mesh.n_vertices < 3:
+        raise RegistrationError(f"the target has only {mesh.n_vertices} vertices")
+    if mesh.diagonal < TARGET_TOO_SMALL * size:
+        raise RegistrationError(
+            f"the target (bounding-box diagonal {mesh.diagonal:.4g}) is far smaller than its landmarks span "
+            f"({size:.4g}): wrong units or a landmark file of another mesh?")
+    distance = index.distances(positions) / size
+    far = np.flatnonzero(distance > OFF_SURFACE_ERROR)
+    if len(far):
+        listed = ", ".join(f"{names[k]} ({100 * distance[k]:.0f}%)" for k in far[:8])
+        raise RegistrationError(f"{len(far)} landmark(s) are far off the target surface (distance as % of "
+                                f"face size): {listed}")
+    warnings = []
+    off = np.flatnonzero(distance > OFF_SURFACE_WARNING)
+    if len(off):
+        warnings.append(f"{len(off)} landmark(s) are {100 * OFF_SURFACE_WARNING:.0f}-{100 * OFF_SURFACE_ERROR:.0f}% "
+                        f"of the face size off the surface: " + ", ".join(names[k] for k in off[:8]))
+    return warnings
+
+
+def layout_warning(template, positions: np.ndarray) -> str | None:
+    """A warning when the landmarks fit the template's landmark layout badly even affinely."""
+    from faceapp.core.rigid import affine_from_points
+
+    source = template.coarse.landmark_positions()
+    affine = affine_from_points(source, positions, regularization=0.05)
+    size = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
+    rms = float(np.sqrt(np.mean(np.sum((affine.apply(source) - positions) ** 2, axis=1))) / size)
+    if rms > LAYOUT_WARNING:
+        return (f"the landmarks fit the template's layout badly (RMS {100 * rms:.1f}% of face size after an "
+                "affine fit): mislabelled or left/right swapped?")
+    return None
+
+
+# ---------------------------------------------------------------------- the stage
+def _mesh_of(target):
+    """(Mesh, path or None, format or None, warnings) of a LoadedMesh, pipeline Target or Mesh."""
+    from faceapp.core.mesh import Mesh
+
+    if isinstance(target, Mesh):
+        return target, None, None, ()
+    return target.mesh, getattr(target, "path", None), getattr(target, "format", None), tuple(
+        getattr(target, "warnings", ()) or ())
+
+
+def template_to_target(vertices: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex distance of the conformed template to the target and whether it is covered.
+
+    For a point cloud the distance is to the plane of the nearest point (its estimated normal),
+    so the cloud's sampling density does not count as fitting error.
+    """
+    matches = index.closest(vertices)
+    if index.is_points:
+        errors = np.abs(np.einsum("ij,ij->i", vertices - matches.points, matches.normals))
+    else:
+        errors = matches.distances
+    return errors, ~matches.on_boundary
+
+
+def register_target(target, landmarks, options=None, template=None, *, load_seconds: float = 0.0,
+                    landmarks_path=None):
+    """Validate, register and measure; a generator of RegistrationSteps returning a TargetRegistration.
+
+    target    : faceapp.io.meshes.LoadedMesh, faceapp.pipeline.target.Target or faceapp.core.mesh.Mesh
+    landmarks : faceapp.core.landmarks.LandmarkSet with (at least) the 44 template landmarks
+    options   : faceapp.core.nonrigid.RegistrationOptions (defaults if None)
+    template  : faceapp.io.template.Template (default: load_template())
+    """
+    from faceapp.core import metrics
+    from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.core.nonrigid import RegistrationOptions, register_iter
+
+    started = time.perf_counter()
+    if template is None:
+        from faceapp.io.template import load_template
+
+        template = load_template()
+    options = options or RegistrationOptions()
+    mesh, path, fmt, load_warnings = _mesh_of(target)
+    names = tuple(template.landmark_names)
+    positions = landmark_positions_for(landmarks, template)
+    check_landmark_layout(positions, names)
+    t0 = time.perf_counter()
+    if mesh.n_vertices == 0:
+        raise RegistrationError("the target has no vertices")
+    index = SurfaceIndex.from_mesh(mesh)
+    index_seconds = time.perf_counter() - t0
+    warnings = list(check_target(mesh, positions, names, index))
+    layout = layout_warning(template, positions)
+    if layout:
+        warnings.append(layout)
+    result = yield from register_iter(index, positions, template, options)
+
+    t0 = time.perf_counter()
+    size = result.face_size
+    errors, covered = template_to_target(result.dense, index)
+    coverage = float(covered.mean())
+    fit = metrics.error_summary(errors[covered] if covered.any() else errors, size)
+    reverse = None
+    if not mesh.is_points:
+        back, back_covered = metrics.target_to_template_errors(mesh.vertices, result.dense, template.dense.triangles)
+        if back_covered.any():
+            reverse = metrics.error_summary(back[back_covered], size)
+    flipped = metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles)
+    metrics_seconds = time.perf_counter() - t0
+    if result.flipped_normals:
+        warnings.append("the target's normals point inward; they were reversed for matching")
+    if coverage < 0.8:
+        warnings.append(f"only {100 * coverage:.0f}% of the template lies over the target's surface "
+                        "(the rest hangs over its boundary)")
+    failure = None
+    if coverage < FAILED_COVERAGE:
+        failure = f"only {100 * coverage:.0f}% of the template found the target's surface"
+    elif fit["mean"] > FAILED_MEAN or fit["p95"] > FAILED_P95:
+        failure = (f"fit error far beyond normal (mean {100 * fit['mean']:.2f}%, p95 {100 * fit['p95']:.2f}% "
+                   f"of face size; normal fits stay below {100 * FAILED_MEAN:.0f}% / {100 * FAILED_P95:.0f}%): "
+                   "not a face, or landmarks placed wrongly")
+    residuals = result.landmark_residuals
+    worst = int(np.argmax(residuals))
+    timings = {"load": float(load_seconds), "index": index_seconds,
+               "rigid": result.timings_s["rigid"] + result.timings_s["affine"],
+               "nonrigid_coarse": result.timings_s["nonrigid_coarse"],
+               "nonrigid_dense": result.timings_s["nonrigid_dense"], "metrics": metrics_seconds}
+    timings["total"] = float(load_seconds) + time.perf_counter() - started
+    report = {
+        "format": REPORT_FORMAT,
+        "version": REPORT_VERSION,
+        "target": {"path": None if path is None else str(path), "format": fmt, "kind": mesh.kind,
+                   "vertices": mesh.n_vertices, "faces": mesh.n_faces, "warnings": list(load_warnings)},
+        "landmarks": {"path": None if landmarks_path is None else str(landmarks_path), "count": len(names)},
+        "registration": {
+            "coarse_vertices": template.coarse.n_vertices,
+            "dense_vertices": template.dense.n_vertices,
+            "iterations": dict(result.iterations),
+            "face_size": size,
+            "fit_error": fit,
+            "fit_error_target_to_template": reverse,
+            "coverage": coverage,
+            "landmark_residuals": {"mean": float(residuals.mean()), "max": float(residuals.max()),
+                                   "worst": names[worst]},
+            "flipped_triangles": flipped,
+            "status": "failed" if failure else "ok",
+            "failure": failure,
+            "warnings": warnings,
+            "similarity_scale": result.similarity.scale,
+            "affine_stretches": [float(s) / result.similarity.scale for s in result.affine.singular_values],
+            "options": _options_json(options),
+        },
+        "timings_s": timings,
+    }
+    return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report)
+
+
+def _options_json(options) -> dict:
+    out = asdict(options)
+    for key in ("coarse_schedule", "dense_schedule"):
+        out[key] = [[s["stiffness"], s["landmark_weight"], s["max_iterations"]] for s in out[key]]
+    return out
+
+
+def run_registration(target, landmarks, options=None, template=None, on_step=None, **kwargs) -> TargetRegistration:
+    """Drain :func:`register_target` (calling ``on_step(step)`` per iteration) and return its result."""
+    generator = register_target(target, landmarks, options, template, **kwargs)
+    while True:
+        try:
+            step = next(generator)
+        except StopIteration as stop:
+            return stop.value
+        if on_step is not None:
+            on_step(step)
+
+
+def write_registration(out_dir, registration: TargetRegistration, template=None) -> dict:
+    """Write the conformed template, the template neutral, errors and report.json into ``out_dir``.
+
+    Every file is written atomically. Returns {name: path} of what was written (also put in the
+    report under ``"outputs"``).
+    """
+    from faceapp.core.mesh import Mesh
+    from faceapp.io.atomic import atomic_output, atomic_write_text
+    from faceapp.io.meshes import save_mesh
+
+    if template is None:
+        from faceapp.io.template import load_template
+
+        template = load_template()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = registration.result
+    written = {}
+    dense_tris = np.asarray(template.dense.triangles)
+    save_mesh(Mesh.from_triangles(result.dense, dense_tris), out / CONFORMED_NAME)
+    written["conformed"] = CONFORMED_NAME
+    save_mesh(Mesh.from_triangles(result.coarse, np.asarray(template.coarse.triangles)), out / CONFORMED_COARSE_NAME)
+    written["conformed_coarse"] = CONFORMED_COARSE_NAME
+    save_mesh(Mesh.from_triangles(np.asarray(template.dense.neutral, dtype=np.float64), dense_tris),
+              out / TEMPLATE_NAME)
+    written["template_neutral"] = TEMPLATE_NAME
+    with atomic_output(out / ERRORS_NAME) as temp:
+        with open(temp, "wb") as stream:
+            np.save(stream, registration.template_errors.astype(np.float64))
+    written["fit_error"] = ERRORS_NAME
+    report = dict(registration.report)
+    report["outputs"] = dict(written, fit_error_units="target units, one value per conformed vertex")
+    atomic_write_text(out / REPORT_NAME, json.dumps(report, indent=2) + "\n")
+    written["report"] = REPORT_NAME
+    return {k: out / v for k, v in written.items()}
