@@ -281,3 +281,18 @@ def test_the_target_is_framed_from_the_front_once_its_orientation_is_known(windo
     window.reset_camera()
     direction = np.subtract(camera.position, camera.focal_point)
     assert direction @ [0.0, 0.0, -1.0] / np.linalg.norm(direction) > 0.99
+
+
+def test_the_viewport_is_interactive_even_after_off_screen_rendering(qtbot, monkeypatch):
+    """Off-screen renderers (exports, landmark proposal) may set pyvista.OFF_SCREEN globally;
+    the window's viewport must still be a live, interactive view."""
+    import pyvista
+
+    monkeypatch.setattr(pyvista, "OFF_SCREEN", True)
+    win = MainWindow()
+    qtbot.addWidget(win)
+    win.show()
+    qtbot.waitExposed(win)
+    assert win.viewport.iren is not None
+    assert foreground_fraction(viewport_image(win)) > 0.05
+    win.close()

@@ -99,7 +99,9 @@ class MainWindow(QMainWindow):
         self._closed = False
         self.template = template_face()
 
-        self.viewport = QtInteractor(self)
+        # off_screen=False explicitly: modules that render off-screen may have set the global
+        # pyvista.OFF_SCREEN, which QtInteractor would otherwise follow (and have no interactor).
+        self.viewport = QtInteractor(self, off_screen=False)
         self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
         # The keyboard belongs to the window's actions (F, W, later Space and the arrows):
         # drop VTK's one-letter interactor keys (3 = stereo, e = exit, p = pick...) and
