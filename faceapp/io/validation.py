@@ -112,6 +112,10 @@ def polygon_distinct_counts(mesh: Mesh) -> np.ndarray:
     """(f,) int: how many distinct vertices each polygon has."""
     if mesh.is_points:
         return np.zeros(0, np.int64)
+    sizes = mesh.face_sizes
+    if np.all(sizes == sizes[0]):  # all triangles or all quads: one sort per row
+        rows = np.sort(mesh.face_vertices.reshape(-1, int(sizes[0])), axis=1)
+        return 1 + np.count_nonzero(rows[:, 1:] != rows[:, :-1], axis=1)
     face_of_corner = np.repeat(np.arange(mesh.n_faces), mesh.face_sizes)
     order = np.lexsort((mesh.face_vertices, face_of_corner))
     fv, ff = mesh.face_vertices[order], face_of_corner[order]
