@@ -9,7 +9,7 @@ import pytest
 from faceapp.core.animation import BlendshapeEvaluator
 from faceapp.core.mesh import Mesh
 from faceapp.errors import ExportError
-from faceapp.io.export_gltf import build_glb, glb_vertex_layout, write_glb
+from faceapp.io.export_gltf import build_glb, glb_vertex_layout, source_vertex_attribute, write_glb
 from faceapp.io.obj import parse_obj
 from faceapp.pipeline.export import clip_shape_weights
 from tools.gltf_validator import assert_valid_gltf
@@ -246,3 +246,12 @@ def test_file_normals_are_kept(tmp_path):
     gltf = pygltflib.GLTF2().load(str(path))
     normals = accessor_array(gltf, gltf.meshes[0].primitives[0].attributes.NORMAL)
     assert np.allclose(normals, [[0, 0, 1], [0, 0, 1], [0, 0.6, 0.8]], atol=1e-6)
+
+
+def test_source_vertex_attribute_stays_exact_for_huge_targets():
+    small, kind = source_vertex_attribute(np.array([0, 5, 2 ** 24 - 1]))
+    assert kind == "SCALAR" and small.dtype == np.float32 and small[-1] == 2 ** 24 - 1
+    indices = np.array([0, 70_000, 2 ** 24 + 3, 300_000_000])
+    big, kind = source_vertex_attribute(indices)
+    assert kind == "VEC2" and big.dtype == np.uint16
+    assert np.array_equal(big[:, 0].astype(np.int64) + (big[:, 1].astype(np.int64) << 16), indices)

@@ -104,3 +104,13 @@ def test_video_export_is_atomic_and_cancellable(animated, tmp_path):
         write_video(path, mesh, clip_frames, fps=0)
     with pytest.raises(ExportError, match="too small"):
         write_video(path, mesh, clip_frames, fps=10, size=(8, 8))
+
+
+def test_point_cloud_video(animated, tmp_path):
+    from faceapp.core.mesh import Mesh
+
+    mesh, clip_frames, _ = animated
+    cloud = Mesh.points(mesh.vertices[::5])
+    path = tmp_path / "cloud.mp4"
+    write_video(path, cloud, [f[::5] for f in clip_frames[:3]], fps=8, count=3, front=(0, 0, 1), size=(96, 96))
+    assert read_video_properties(path) == (3, 8.0)

@@ -21,8 +21,9 @@ What the file holds:
 **Vertex order.** glTF has one UV (and normal) per vertex, OBJ-style files one per face
 corner, so a vertex on a UV seam (or a hard normal edge) must be duplicated inside the glb.
 The glb's first ``N`` vertices are the target's ``N`` vertices in their own order; the seam
-copies follow, and the custom attribute ``_SOURCE_VERTEX`` (float, exact up to 2^24) gives,
-for every glb vertex, the target vertex it copies, so any consumer can map back. The OBJ and
+copies follow, and the custom attribute ``_SOURCE_VERTEX`` gives, for every glb vertex, the
+target vertex it copies, so any consumer can map back (a float; for targets of 2^24 vertices
+or more a VEC2 of unsigned shorts, low and high 16 bits: glTF forbids 32-bit integer attributes). The OBJ and
 PLY frame exports keep the target's vertex order exactly, without any duplication.
 """
 
@@ -114,6 +115,18 @@ def glb_vertex_layout(mesh: Mesh) -> GlbLayout:
     normal_index[new_index] = unique[:, 2]
     triangles = new_index[inverse[mesh.triangle_corners]]
     return GlbLayout(source_vertex, uv_index, normal_index, triangles)
+
+
+def source_vertex_attribute(source: np.ndarray) -> tuple[np.ndarray, str]:
+    """The ``_SOURCE_VERTEX`` attribute data and type for (M,) target vertex indices.
+
+    glTF forbids UNSIGNED_INT vertex attributes, so the index is a float (exact below 2^24);
+    for bigger targets it is a VEC2 of UNSIGNED_SHORT ``(index & 0xFFFF, index >> 16)``.
+    """
+    source = np.asarray(source, dtype=np.int64)
+    if len(source) == 0 or source.max() < 2 ** 24:
+        return source.astype(np.float32), "SCALAR"
+    return np.stack([source & 0xFFFF, source >> 16], axis=1).astype(np.uint16), "VEC2"
 
 
 class _Buffer:
@@ -291,7 +304,7 @@ def build_glb(mesh: Mesh, shape_names: Sequence[str], deltas, animations: Mappin
         colors = np.clip(mesh.colors[source], 0.0, 1.0).astype(np.float32)
         attributes["COLOR_0"] = buffer.accessor(colors, "VEC4" if colors.shape[1] == 4 else "VEC3", _ARRAY_BUFFER)
     if m > len(mesh.vertices):
-        attributes["_SOURCE_VERTEX"] = buffer.accessor(source.astype(np.float32), "SCALAR", _ARRAY_BUFFER)
+        attributes["_SOURCE_VERTEX"] = buffer.accessor(*source_vertex_attribute(source), _ARRAY_BUFFER)
 
     primitive = {"attributes": attributes}
     if mesh.is_points:
