@@ -231,7 +231,8 @@ class SurfaceIndex:
         triangle = candidate[rows, best]
         closest = projected[rows, best]
         tri_corners = self.vertices[self.triangles[triangle]]
-        bary = np.nan_to_num(trimesh.triangles.points_to_barycentric(tri_corners, closest))
+        with np.errstate(divide="ignore", invalid="ignore"):   # degenerate triangles: fixed below
+            bary = np.nan_to_num(trimesh.triangles.points_to_barycentric(tri_corners, closest))
         bary = np.clip(bary, 0.0, 1.0)
         bary /= np.where(bary.sum(axis=1, keepdims=True) > 0, bary.sum(axis=1, keepdims=True), 1.0)
         normals = _unit(np.einsum("mk,mkd->md", bary, self.vertex_normals[self.triangles[triangle]]))

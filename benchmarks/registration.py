@@ -1,0 +1,209 @@
+"""Registration benchmark: accuracy and speed on ground-truth faces, trimesh side by side, shared targets.
+
+    python benchmarks/registration.py [--quick] [--cases a,b] [--no-trimesh] [--no-shared]
+                                      [--trimesh-cases a,b] [--option key=value ...]
+
+Prints one table. Rows:
+
+- ``gt``: every ground-truth case of :mod:`ground_truth` (``--quick``: its quick subset):
+  correspondence error (conformed dense vertex vs its true position: mean, p95), surface fit
+  error (template -> target: mean, p95, max), all as % of face size; flipped triangles;
+  seconds for the surface index, rigid (+affine), coarse, dense and the total;
+- ``amberg`` / ``sumner``: the same target, landmarks (barycentric on the dense template) and
+  rigid start (faceapp's rigid stage: landmark similarity + scaled ICP) through
+  ``trimesh.registration.nricp_amberg`` / ``nricp_sumner`` with their default schedules and the
+  distance threshold set to 10% of the face size; they take 5-60 s each, so only
+  :data:`TRIMESH_CASES` (``--quick``: the first two) run, listed in the table;
+- ``shared``: every shared target with a landmark file ``tests/data/landmarks/<folder>.json``
+  (others are listed as skipped): fit error, flipped triangles, status and time.
+
+``--option smoothness=membrane`` etc. override :class:`RegistrationOptions` fields (JSON values).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import ground_truth  # noqa: E402
+
+from faceapp import shared_data_dir  # noqa: E402
+
+TRIMESH_CASES = ("remesh5k_A", "stretch_y_A", "remesh20k_B", "points_A")
+LANDMARK_FOLDER = ROOT / "tests" / "data" / "landmarks"
+
+
+def _pct(x) -> str:
+    return "-" if x is None or x != x else f"{100 * x:.2f}"
+
+
+def run_faceapp(case, template, options):
+    """faceapp on one ground-truth case: (row dict, RegistrationResult)."""
+    from faceapp.core import metrics
+    from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.core.nonrigid import register
+    from faceapp.pipeline.register import template_to_target
+
+    t0 = time.perf_counter()
+    index = SurfaceIndex.from_mesh(case.mesh)
+    t_index = time.perf_counter() - t0
+    result = register(index, case.landmarks, template, options)
+    total = time.perf_counter() - t0
+    corr = metrics.error_summary(metrics.correspondence_errors(result.dense, case.true_positions["dense"]),
+                                 case.face_size)
+    errors, covered = template_to_target(result.dense, index)
+    fit = metrics.error_summary(errors[covered], case.face_size)
+    t = result.timings_s
+    row = {"kind": "gt", "case": case.name, "method": "faceapp", "corr": corr, "fit": fit,
+           "flipped": metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles),
+           "t_index": t_index, "t_rigid": t["rigid"] + t["affine"], "t_coarse": t["nonrigid_coarse"],
+           "t_dense": t["nonrigid_dense"], "t_total": total}
+    return row, result, index
+
+
+def run_trimesh(case, template, result, index, method: str):
+    """trimesh's nricp_amberg / nricp_sumner from faceapp's rigid start (similarity)."""
+    import trimesh
+
+    from faceapp.core import metrics
+    from faceapp.pipeline.register import template_to_target
+
+    level = template.dense
+    start = result.similarity.apply(level.neutral)
+    source = trimesh.Trimesh(start, level.triangles, process=False)
+    target = case.mesh.vertices if case.mesh.is_points else case.mesh.to_trimesh()
+    fn = trimesh.registration.nricp_amberg if method == "amberg" else trimesh.registration.nricp_sumner
+    t0 = time.perf_counter()
+    try:
+        vertices = fn(source, target, source_landmarks=(np.asarray(level.landmark_triangles),
+                                                        np.asarray(level.landmark_barycentric)),
+                      target_positions=case.landmarks, distance_threshold=0.1 * case.face_size)
+    except Exception as error:  # noqa: BLE001 - a benchmark row records a competitor's failure
+        return {"kind": method, "case": case.name, "method": method, "error": f"{type(error).__name__}: {error}",
+                "t_total": time.perf_counter() - t0}
+    total = time.perf_counter() - t0
+    vertices = np.asarray(vertices, dtype=np.float64)
+    corr = metrics.error_summary(metrics.correspondence_errors(vertices, case.true_positions["dense"]), case.face_size)
+    errors, covered = template_to_target(vertices, index)
+    return {"kind": method, "case": case.name, "method": method, "corr": corr,
+            "fit": metrics.error_summary(errors[covered], case.face_size),
+            "flipped": metrics.flipped_triangles(level.neutral, vertices, level.triangles), "t_total": total}
+
+
+def run_shared(template, options):
+    """Rows for every shared target with a landmark file; and the names skipped."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.pipeline.register import run_registration
+
+    rows, skipped = [], []
+    targets = shared_data_dir() / "targets"
+    for folder in sorted(p for p in targets.iterdir() if p.is_dir()):
+        lm_path = LANDMARK_FOLDER / f"{folder.name}.json"
+        meshes = sorted(f for f in folder.iterdir() if f.suffix.lower() in (".obj", ".ply", ".stl", ".off"))
+        if not lm_path.exists() or not meshes:
+            skipped.append(folder.name)
+            continue
+        t0 = time.perf_counter()
+        loaded = load_mesh(meshes[0])
+        landmarks = read_landmarks(lm_path, known_names=template.landmark_names)
+        load = time.perf_counter() - t0
+        try:
+            reg = run_registration(loaded, landmarks, options, template, load_seconds=load)
+        except Exception as error:  # noqa: BLE001
+            rows.append({"kind": "shared", "case": folder.name, "method": "faceapp",
+                         "error": f"{type(error).__name__}: {error}"})
+            continue
+        r = reg.report["registration"]
+        t = reg.report["timings_s"]
+        rows.append({"kind": "shared", "case": folder.name, "method": "faceapp", "fit": r["fit_error"],
+                     "flipped": r["flipped_triangles"], "status": r["status"], "t_index": t["index"],
+                     "t_rigid": t["rigid"], "t_coarse": t["nonrigid_coarse"], "t_dense": t["nonrigid_dense"],
+                     "t_total": t["index"] + t["rigid"] + t["nonrigid_coarse"] + t["nonrigid_dense"],
+                     "vertices": loaded.mesh.n_vertices})
+    return rows, skipped
+
+
+def print_table(rows) -> None:
+    head = (f"{'kind':7s} {'case':22s} {'method':8s} {'corr mean':>9s} {'corr p95':>8s} {'fit mean':>8s} "
+            f"{'fit p95':>7s} {'fit max':>7s} {'flip':>4s} {'index':>6s} {'rigid':>6s} {'coarse':>6s} "
+            f"{'dense':>6s} {'total':>6s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        if "error" in r:
+            print(f"{r['kind']:7s} {r['case']:22s} {r['method']:8s} failed after {r.get('t_total', 0):.1f} s: "
+                  f"{r['error'][:80]}")
+            continue
+        corr = r.get("corr") or {}
+        fit = r.get("fit") or {}
+
+        def sec(key):
+            return f"{r[key]:6.2f}" if key in r else f"{'-':>6s}"
+
+        print(f"{r['kind']:7s} {r['case']:22s} {r['method']:8s} {_pct(corr.get('mean')):>9s} "
+              f"{_pct(corr.get('p95')):>8s} {_pct(fit.get('mean')):>8s} {_pct(fit.get('p95')):>7s} "
+              f"{_pct(fit.get('max')):>7s} {r.get('flipped', '-'):>4} {sec('t_index')} {sec('t_rigid')} "
+              f"{sec('t_coarse')} {sec('t_dense')} {sec('t_total')}"
+              + (f"  {r['status']}" if "status" in r else ""))
+    print("errors in % of face size (diagonal of the 44 landmarks' bounding box); times in seconds")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the quick subset of cases")
+    parser.add_argument("--cases", help="comma-separated ground-truth case names")
+    parser.add_argument("--trimesh-cases", help="comma-separated cases for nricp_amberg/nricp_sumner")
+    parser.add_argument("--no-trimesh", action="store_true", help="skip trimesh's nricp_amberg/nricp_sumner")
+    parser.add_argument("--no-shared", action="store_true", help="skip the shared targets")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a RegistrationOptions field (JSON value)")
+    parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    args = parser.parse_args(argv)
+
+    from faceapp.core.nonrigid import RegistrationOptions
+    from faceapp.io.template import load_template
+
+    template = load_template()
+    options = RegistrationOptions()
+    for item in args.option:
+        key, _, value = item.partition("=")
+        options = replace(options, **{key: json.loads(value)})
+    names = args.cases.split(",") if args.cases else ground_truth.case_names(args.quick)
+    trimesh_cases = (args.trimesh_cases.split(",") if args.trimesh_cases
+                     else TRIMESH_CASES[:2] if args.quick else TRIMESH_CASES)
+    rows = []
+    for name in names:
+        case = ground_truth.make_case(name, template)
+        row, result, index = run_faceapp(case, template, options)
+        rows.append(row)
+        if not args.no_trimesh and name in trimesh_cases:
+            for method in ("amberg", "sumner"):
+                rows.append(run_trimesh(case, template, result, index, method))
+        print(f"... {name} done", file=sys.stderr, flush=True)
+    skipped = []
+    if not args.no_shared:
+        shared_rows, skipped = run_shared(template, options)
+        rows += shared_rows
+    print_table(rows)
+    if not args.no_trimesh:
+        print(f"trimesh runs on: {', '.join(c for c in trimesh_cases if c in names) or 'none'}")
+    if skipped:
+        print(f"shared targets skipped (no tests/data/landmarks/<folder>.json): {', '.join(skipped)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
