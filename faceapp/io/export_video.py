@@ -75,7 +75,7 @@ def default_up(front) -> np.ndarray:
 
 def frame_camera(points, front, up=None, aspect: float = 1.0, margin: float = 1.08,
                  view_angle: float = VIEW_ANGLE) -> CameraPose:
-    """A camera in front of ``points`` (m, 3) that sees their whole bounding box.
+    """A camera in front of ``points`` (m, 3), as close as it can be while seeing all of them.
 
     front : (3,) float  direction from the points towards the camera
     up    : (3,) float  screen up (made perpendicular to ``front``; default :func:`default_up`)
@@ -93,10 +93,15 @@ def frame_camera(points, front, up=None, aspect: float = 1.0, margin: float = 1.
     up /= np.linalg.norm(up)
     low, high = points.min(axis=0), points.max(axis=0)
     centre = 0.5 * (low + high)
-    radius = max(0.5 * float(np.linalg.norm(high - low)), 1e-12)
-    half_vertical = math.radians(view_angle) / 2
-    half = min(half_vertical, math.atan(math.tan(half_vertical) * aspect))
-    distance = margin * radius / math.sin(half)
+    right = np.cross(up, front)
+    relative = points - centre
+    along, lateral, vertical = relative @ front, np.abs(relative @ right), np.abs(relative @ up)
+    tan_vertical = math.tan(math.radians(view_angle) / 2)
+    tan_horizontal = tan_vertical * aspect
+    # the nearest camera distance at which every point is inside the frustum (with a margin)
+    needed = along + margin * np.maximum(vertical / tan_vertical, lateral / tan_horizontal)
+    extent = max(float(np.linalg.norm(high - low)), 1e-12)
+    distance = max(float(needed.max()), float(along.max()) + 0.05 * extent)
     position = centre + distance * front
     return CameraPose(tuple(position), tuple(centre), tuple(up), view_angle)
 
