@@ -94,9 +94,10 @@ def test_levels_are_clean_oriented_manifolds_with_rim_and_three_openings(templat
     assert n - n_edges + len(level.triangles) == 1 - 3
     # no degenerate or sliver triangles
     a = angles(level.neutral, level.triangles)
-    assert a.min() > 5.0
-    assert np.percentile(a.min(axis=1), 1) > 25.0
-    assert np.median(a.min(axis=1)) > 45.0
+    assert a.min() > 15.0
+    assert np.percentile(a.min(axis=1), 1) > 30.0
+    assert np.median(a.min(axis=1)) > 50.0
+    assert a.max() < 140.0
 
 
 @pytest.mark.parametrize("level_name", ["coarse", "dense"])
@@ -200,9 +201,11 @@ def test_landmarks_lie_on_both_levels_at_their_ict_vertices(template, ict_neutra
     assert len(names) == 44 and len(set(names)) == 44
     size = face_size(template)
     target = ict_neutral.vertices[template.landmark_ict_vertices]
-    for level in levels(template):
+    # the levels are piecewise flat approximations of the ICT surface: their chordal error bounds
+    # how far the closest point can be (coarse ~0.7 cm edges, dense half that)
+    for level, tolerance in zip(levels(template), (0.015, 0.006)):
         positions = level.landmark_positions()
-        assert np.linalg.norm(positions - target, axis=1).max() < 0.01 * size
+        assert np.linalg.norm(positions - target, axis=1).max() < tolerance * size
         assert np.all(level.landmark_barycentric >= 0)
         assert np.allclose(level.landmark_barycentric.sum(axis=1), 1.0)
         # positions follow any deformation of the level

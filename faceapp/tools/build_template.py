@@ -115,8 +115,8 @@ ARKIT_MISSING = {"cheekRaiser_L", "cheekRaiser_R"}
 NOT_SHAPES = {"generic_neutral_mesh", "PupilDilate_L", "PupilDilate_R"}
 
 # ---------------------------------------------------------------------------- build settings
-#: Coarse vertex count aimed at (the paper's 1,200).
-TARGET_COARSE_VERTICES = 1200
+#: Vertex count the sizing aims at; the boundary clearance then drops ~1.5%, giving ~1,200 (the paper's 1,200).
+TARGET_COARSE_VERTICES = 1218
 #: Spacing near the openings as a fraction of the spacing far from them, and the distance
 #: (fraction of the landmark bounding-box diagonal) over which it blends back to 1.
 OPENING_SPACING_RATIO = 0.4
@@ -126,6 +126,14 @@ BOUNDARY_SPACING_RATIO = 0.9
 LLOYD_ITERATIONS = 60
 #: Rounds of tangential relaxation (on the ICT surface) and Delaunay flips after triangulating.
 RELAX_ROUNDS = 3
+DENSE_RELAX_STEPS = 5
+#: Rounds of removing the interior vertex of triangles with an angle under CLEANUP_MIN_ANGLE.
+CLEANUP_ROUNDS = 4
+CLEANUP_MIN_ANGLE = 20.0
+#: Projections onto the ICT face search the ICT triangles this many rings around a seed.
+PROJECTION_RINGS = 3
+#: Interior vertices closer than this many local spacings to a boundary sample are dropped.
+BOUNDARY_CLEARANCE = 0.65
 RELAX_STEPS = 4
 SEED = 20240601
 FORMAT_VERSION = 1
@@ -143,15 +151,22 @@ class SourceFace:
     vertices: FloatArray
     triangles: IntArray
     loops: dict
+    n_ict_vertices: int
 
 
 # ---------------------------------------------------------------------------- reading
 def read_obj_vertices(path: Path) -> FloatArray:
-    """(n, 3) float: the ``v`` lines of an OBJ file (fast path: the ICT shapes share topology)."""
-    from faceapp.io.obj import parse_obj
+    """(n, 3) float: the ``v`` lines of an OBJ file, in file order.
 
-    mesh, _ = parse_obj(Path(path).read_text())
-    return mesh.vertices
+    A fast path for the ICT expression shapes, which share the neutral's topology and only
+    differ in positions (``faceapp.io.obj.parse_obj`` reads the neutral; the tests check both
+    readers agree on the shapes).
+    """
+    rows = [line[2:] for line in Path(path).read_text().splitlines() if line.startswith("v ")]
+    numbers = np.array(" ".join(rows).split(), dtype=np.float64)
+    if len(numbers) != 3 * len(rows):
+        raise ValueError(f"{path}: expected 3 coordinates on every v line")
+    return numbers.reshape(-1, 3)
 
 
 def read_source_face(data: Path) -> SourceFace:
@@ -164,7 +179,7 @@ def read_source_face(data: Path) -> SourceFace:
                   neutral.face_offsets[:NARROW_POLYGONS + 1])
     triangles = region.triangles.copy()
     loops = name_loops(region.vertices, triangles, ordered_boundary_loops(triangles))
-    return SourceFace(region.vertices.copy(), triangles, loops)
+    return SourceFace(region.vertices.copy(), triangles, loops, neutral.n_vertices)
 
 
 def shape_names(data: Path) -> tuple[str, ...]:
@@ -526,6 +541,7 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
     uv_all = untangle(uv_all, filled_t)
     uv = uv_all[: len(v)]
     region_locator = PlanarLocator(uv_all, filled_t)
+    rings = triangle_rings(tri)
 
     # surface samples (domain only) with their 3D area and conformal scale
     corners = v[tri]
@@ -609,7 +625,7 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
     xyz = np.einsum("mk,mkd->md", bary_of, corners[triangle_of])
     local_scale = np.sqrt(area3d / area2d)[triangle_of]
     distance, _ = cKDTree(boundary_uv).query(generators)
-    generators = generators[distance * local_scale > 0.5 * spacing(xyz)]
+    generators = generators[distance * local_scale > BOUNDARY_CLEARANCE * spacing(xyz)]
 
     points_uv = np.vstack([boundary_uv, generators])
     triangle_of, bary_of = region_locator.locate(generators)
@@ -622,31 +638,88 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
     distance, nearest = cKDTree(boundary_uv).query(hole_ghosts)
     hole_ghosts = hole_ghosts[distance > 0.75 * spacing_uv[nearest]]
     segments = np.concatenate([np.stack([loop, np.roll(loop, -1)], axis=1) for loop in loops_out.values()])
-    triangles = constrained_delaunay(points_uv, segments, hole_ghosts)
-    triangles = domain_triangles(triangles, segments, points_uv, region_locator, first_fill)
-    triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
     embedding = Embedding(np.concatenate([e.triangle for e in boundary_embeddings] + [interior_embedding.triangle]),
                           np.vstack([e.barycentric for e in boundary_embeddings] + [interior_embedding.barycentric]))
-    for _ in range(RELAX_ROUNDS):
-        embedding = relax_interior(source, triangles, embedding, n_boundary, uv, region_locator, first_fill)
-        points_xyz = embedding.evaluate(v, tri)
-        points_uv = embedding.evaluate(uv, tri)
+    for _ in range(CLEANUP_ROUNDS + 1):
+        points_xyz, points_uv = embedding.evaluate(v, tri), embedding.evaluate(uv, tri)
+        triangles = constrained_delaunay(points_uv, segments, hole_ghosts)
+        triangles = domain_triangles(triangles, segments, points_uv, region_locator, first_fill)
         triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
+        for _ in range(RELAX_ROUNDS):
+            embedding = relax_interior(source, triangles, embedding, np.arange(len(points_uv)) >= n_boundary, uv,
+                                       rings)
+            points_xyz = embedding.evaluate(v, tri)
+            points_uv = embedding.evaluate(uv, tri)
+            triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
+        # the creased mouth corners can still hold a sliver: drop its interior vertex and redo
+        drop = sliver_vertices(points_xyz, triangles, n_boundary, CLEANUP_MIN_ANGLE)
+        if len(drop) == 0:
+            break
+        keep = np.setdiff1d(np.arange(len(points_uv)), drop)
+        embedding = Embedding(embedding.triangle[keep], embedding.barycentric[keep])
     triangles = triangles[np.lexsort((triangles[:, 2], triangles[:, 1], triangles[:, 0]))]
     return {"triangles": triangles.astype(np.int64), "embedding": embedding, "uv": points_uv,
             "loops": loops_out, "loop_positions": boundary_position, "base_spacing": base, "diagonal": diagonal,
-            "region_uv": uv, "region_locator": region_locator, "first_fill": first_fill}
+            "region_uv": uv, "region_locator": region_locator, "first_fill": first_fill, "rings": rings}
 
 
-def relax_interior(source: SourceFace, triangles, embedding: Embedding, n_fixed: int, region_uv,
-                   locator: PlanarLocator, first_fill: int, steps: int = RELAX_STEPS, rate: float = 0.5) -> Embedding:
-    """Tangential Laplacian relaxation of the interior vertices, kept on the ICT surface.
+def facing(xyz, triangles, source: SourceFace, embedding: Embedding) -> FloatArray:
+    """(t,) float: cosine between each triangle's normal and the ICT normal under its corners."""
+    from faceapp.core.geometry import triangle_normals
 
-    Each step moves every vertex after the first ``n_fixed`` (the boundary samples) half way
-    toward the mean of its neighbours, within its tangent plane, then projects it back onto the
-    ICT face near its flat position; a move that would fold a triangle in the flat map is undone.
+    ict_normals = triangle_normals(source.vertices, source.triangles)
+    under = ict_normals[embedding.triangle[triangles]].sum(axis=1)
+    under /= np.maximum(np.linalg.norm(under, axis=1, keepdims=True), 1e-300)
+    return np.einsum("ij,ij->i", triangle_normals(xyz, triangles), under)
 
-    triangles : (t, 3) int, region_uv : (n_ict, 2) float
+
+def folds(embedding: Embedding, triangles, source: SourceFace, region_uv) -> np.ndarray:
+    """(t,) bool: triangles folded in the flat map or facing against the ICT surface."""
+    flat = embedding.evaluate(region_uv, source.triangles)
+    xyz = embedding.evaluate(source.vertices, source.triangles)
+    return (signed_areas_2d(flat, triangles) <= 0) | (facing(xyz, triangles, source, embedding) <= 0)
+
+
+def sliver_vertices(xyz, triangles, n_fixed: int, min_angle: float) -> IntArray:
+    """Interior vertices to remove so triangles with an angle under ``min_angle`` (degrees) go away.
+
+    For each such triangle: the movable end of its shortest edge when that edge is short (a
+    needle), else the vertex at its obtuse angle (a cap); vertices below ``n_fixed`` are never
+    chosen. returns : (k,) int sorted unique
+    """
+    p = xyz[triangles]
+    edge = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)  # opposite each corner
+    length = np.linalg.norm(edge, axis=2)
+    cos = np.stack([np.einsum("ij,ij->i", -edge[:, (i + 1) % 3], edge[:, (i + 2) % 3]) /
+                    (length[:, (i + 1) % 3] * length[:, (i + 2) % 3]) for i in range(3)], axis=1)
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    bad = np.flatnonzero(angle.min(axis=1) < min_angle)
+    chosen = []
+    for i in bad:
+        corners = triangles[i]
+        short = int(np.argmin(length[i]))
+        if length[i].min() < 0.5 * np.median(length[i]):
+            ends = [corners[(short + 1) % 3], corners[(short + 2) % 3]]
+            options = [c for c in ends if c >= n_fixed]
+        else:
+            options = [corners[int(np.argmax(angle[i]))]] if corners[int(np.argmax(angle[i]))] >= n_fixed else []
+        if not options:
+            options = [c for c in corners if c >= n_fixed]
+        if options:
+            chosen.append(max(options))
+    return np.unique(np.array(chosen, dtype=np.int64))
+
+
+def relax_interior(source: SourceFace, triangles, embedding: Embedding, movable, region_uv, rings,
+                   steps: int = RELAX_STEPS, rate: float = 0.5) -> Embedding:
+    """Tangential Laplacian relaxation of the ``movable`` vertices, kept on the ICT surface.
+
+    Each step moves every movable vertex half way toward the mean of its neighbours, within its
+    tangent plane, then projects it back onto the ICT face near where it was; a move that would
+    fold a triangle (in the flat map or against the ICT surface normal) is undone.
+
+    triangles : (t, 3) int, movable : (n,) bool, region_uv : (n_ict, 2) float,
+    rings : :func:`triangle_rings` of the ICT region
     """
     from faceapp.core.geometry import vertex_normals
 
@@ -666,17 +739,16 @@ def relax_interior(source: SourceFace, triangles, embedding: Embedding, n_fixed:
         move = total / degree[:, None] - xyz
         normal = vertex_normals(xyz, t)
         move -= np.einsum("ij,ij->i", move, normal)[:, None] * normal
-        free = np.arange(n_fixed, n)
-        moved = project_to_region(xyz[free] + rate * move[free], flat[free], source, locator, first_fill)
+        free = np.flatnonzero(movable)
+        moved = project_near(xyz[free] + rate * move[free], current.triangle[free], source, rings)
         triangle = current.triangle.copy()
         bary = current.barycentric.copy()
         triangle[free], bary[free] = moved.triangle, moved.barycentric
         candidate = Embedding(triangle, bary)
-        new_flat = candidate.evaluate(region_uv, tri)
-        folded = signed_areas_2d(new_flat, t) <= 0
+        folded = folds(candidate, t, source, region_uv) & ~folds(current, t, source, region_uv)
         if folded.any():
             undo = np.unique(t[folded])
-            undo = undo[undo >= n_fixed]
+            undo = undo[np.asarray(movable)[undo]]
             triangle[undo], bary[undo] = current.triangle[undo], current.barycentric[undo]
             candidate = Embedding(triangle, bary)
         current = candidate
@@ -867,29 +939,52 @@ def midpoint_subdivision(triangles, n_vertices: int):
     return dense, edges, stencil
 
 
-def project_to_region(points, points_uv, source: SourceFace, locator: "PlanarLocator", first_fill: int,
-                      candidates: int = 48) -> Embedding:
-    """Closest points on the ICT region to 3D ``points``, searched among the ICT triangles near
-    each point's flat position ``points_uv`` (so a point never lands on the other lip or lid).
+def triangle_rings(triangles, rings: int = PROJECTION_RINGS):
+    """(t, t) bool csr_matrix: triangles within ``rings`` steps of each other (sharing a vertex per step)."""
+    from scipy.sparse import csr_matrix, identity
 
-    points : (m, 3) float, points_uv : (m, 2) float
+    t = np.asarray(triangles)
+    incidence = csr_matrix((np.ones(t.size), (np.repeat(np.arange(len(t)), 3), t.ravel())))
+    step = ((incidence @ incidence.T) > 0).astype(np.int8).tocsr()
+    reach = identity(len(t), dtype=np.int8, format="csr")
+    for _ in range(rings):
+        reach = ((reach @ step) > 0).astype(np.int8).tocsr()
+    return reach
+
+
+def project_near(points, seeds, source: SourceFace, rings) -> Embedding:
+    """Closest points on the ICT region to 3D ``points``, each searched only among the ICT
+    triangles within a few rings of its ``seeds`` (so it never jumps to the other lip, lid or
+    along a crease).
+
+    points : (m, 3) float
+    seeds  : (m, s) int ICT triangles near each point (e.g. where an edge's ends are embedded)
+    rings  : :func:`triangle_rings` of the ICT region
     """
     import trimesh
 
-    _, index = locator.tree.query(points_uv, k=candidates)
-    index = np.where(index < first_fill, index, -1)
-    m, k = index.shape
-    safe = np.where(index >= 0, index, 0)
-    corners = source.vertices[source.triangles[safe]]  # (m, k, 3, 3)
-    closest = trimesh.triangles.closest_point(corners.reshape(-1, 3, 3), np.repeat(points, k, axis=0)).reshape(m, k, 3)
-    distance = np.linalg.norm(closest - points[:, None, :], axis=2)
-    distance[index < 0] = np.inf
-    best = np.argmin(distance, axis=1)
-    rows = np.arange(m)
-    triangle = index[rows, best]
-    bary = trimesh.triangles.points_to_barycentric(corners[rows, best], closest[rows, best])
+    p = np.asarray(points, dtype=np.float64)
+    seeds = np.asarray(seeds, dtype=np.int64).reshape(len(p), -1)
+    queries, candidates = [], []
+    for column in range(seeds.shape[1]):
+        block = rings[seeds[:, column]].tocoo()
+        queries.append(block.row)
+        candidates.append(block.col)
+    query = np.concatenate(queries).astype(np.int64)
+    candidate = np.concatenate(candidates).astype(np.int64)
+    order = np.lexsort((candidate, query))
+    query, candidate = query[order], candidate[order]
+    corners = source.vertices[source.triangles[candidate]]
+    closest = trimesh.triangles.closest_point(corners, p[query])
+    distance = np.linalg.norm(closest - p[query], axis=1)
+    # per query: the candidate with the smallest distance (ties: the lowest triangle index)
+    order = np.lexsort((candidate, distance, query))
+    first = order[np.concatenate([[0], np.flatnonzero(np.diff(query[order])) + 1])]
+    if len(first) != len(p):
+        raise RuntimeError("a point has no candidate triangle")
+    bary = trimesh.triangles.points_to_barycentric(corners[first], closest[first])
     bary = np.clip(bary, 0.0, None)
-    return Embedding(triangle.astype(np.int64), bary / bary.sum(axis=1, keepdims=True))
+    return Embedding(candidate[first], bary / bary.sum(axis=1, keepdims=True))
 
 
 def project_to_loop(points, loop_xyz, start: FloatArray, stop: FloatArray) -> FloatArray:
@@ -930,8 +1025,8 @@ def build_dense(source: SourceFace, coarse: dict):
     n = len(c_xyz)
     d_tri, edges, stencil = midpoint_subdivision(c_tri, n)
     midpoint = 0.5 * (c_xyz[edges[:, 0]] + c_xyz[edges[:, 1]])
-    mid_uv = 0.5 * (coarse["uv"][edges[:, 0]] + coarse["uv"][edges[:, 1]])
-    embedding = project_to_region(midpoint, mid_uv, source, coarse["region_locator"], coarse["first_fill"])
+    ends = coarse["embedding"].triangle[edges]
+    embedding = project_near(midpoint, ends, source, coarse["rings"])
     triangle, bary = embedding.triangle.copy(), embedding.barycentric.copy()
     edge_index = {(int(a), int(b)): i for i, (a, b) in enumerate(edges.tolist())}
     loops = {}
@@ -947,6 +1042,12 @@ def build_dense(source: SourceFace, coarse: dict):
         loops[name] = np.stack([loop, n + which], axis=1).ravel()
     coarse_part = coarse["embedding"]
     full = Embedding(np.concatenate([coarse_part.triangle, triangle]), np.vstack([coarse_part.barycentric, bary]))
+    # closest points can jump along the creases of the mouth corners; a light tangential
+    # relaxation of the interior edge vertices (coarse and boundary vertices fixed) evens them out
+    movable = np.arange(len(full.triangle)) >= n
+    movable[np.concatenate(list(loops.values()))] = False
+    full = relax_interior(source, d_tri, full, movable, coarse["region_uv"], coarse["rings"],
+                          steps=DENSE_RELAX_STEPS)
     return {"triangles": d_tri, "embedding": full, "loops": loops, "upsample": stencil, "edges": edges}
 
 
@@ -1054,7 +1155,13 @@ def build(data: Path) -> dict:
     names = shape_names(data)
     folder = data / "FaceXModel"
     ict_neutral = source.vertices
-    deviations_ict = np.stack([read_obj_vertices(folder / f"{name}.obj")[:NARROW_VERTICES] - ict_neutral for name in names])
+    deviations_ict = []
+    for name in names:
+        shape = read_obj_vertices(folder / f"{name}.obj")
+        if len(shape) != source.n_ict_vertices:
+            raise ValueError(f"{name}.obj has {len(shape)} vertices, the neutral {source.n_ict_vertices}")
+        deviations_ict.append(shape[:NARROW_VERTICES] - ict_neutral)
+    deviations_ict = np.stack(deviations_ict)
     landmark_vertices = np.array([MULTI_PIE_68[i] for _, i, _ in LANDMARKS], dtype=np.int64)
     arrays = {"ict_region_triangles": source.triangles.astype(np.int32),
               "landmark_ict_vertices": landmark_vertices.astype(np.int32)}
@@ -1226,20 +1333,34 @@ def render_figures(template, folder: Path) -> list[Path]:
         return pv.lines_from_points(p)
 
     written = []
-    # both levels with boundary loops and opening sides
-    plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=(2000, 1100), border=False)
-    for column, level in enumerate((template.coarse, template.dense)):
-        plotter.subplot(0, column)
+    # both levels with boundary loops and opening sides; the openings lie a little inside the
+    # lids and lips, so the close-ups draw the surface half transparent
+    plotter = pv.Plotter(off_screen=True, shape=(2, 2), window_size=(2000, 2000), border=False)
+    views = [(0, 0, template.coarse, None), (0, 1, template.dense, None),
+             (1, 0, template.coarse, "mouth"), (1, 1, template.coarse, "eye_R")]
+    for row, column, level, focus in views:
+        plotter.subplot(row, column)
         plotter.add_mesh(poly(level), color="#e8d3c0", show_edges=True, edge_color="#6b5b4e", line_width=0.6,
-                         smooth_shading=False)
+                         opacity=1.0 if focus is None else 0.45)
         plotter.add_mesh(loop_line(level.neutral[level.rim]), color="#1f5fbf", line_width=5)
         for name, side in level.opening_sides.items():
             colour = "#d62728" if name.endswith("upper") else "#2ca02c"
             plotter.add_mesh(loop_line(level.neutral[side], closed=False), color=colour, line_width=5)
-        plotter.add_text(f"{level.name}: {level.n_vertices} vertices, {len(level.triangles)} triangles\n"
-                         "blue rim, red upper lids/lip, green lower", font_size=12)
         plotter.view_xy()
-        plotter.camera.zoom(1.35)
+        if focus is None:
+            plotter.add_text(f"{level.name}: {level.n_vertices} vertices, {len(level.triangles)} triangles\n"
+                             "blue rim; red upper, green lower lid/lip side of each opening", font_size=11)
+            plotter.camera.zoom(1.3)
+        else:
+            loop = level.openings[focus]
+            centre = level.neutral[loop].mean(axis=0)
+            extent = np.ptp(level.neutral[loop], axis=0)[:2].max()
+            plotter.camera.focal_point = tuple(centre)
+            plotter.camera.position = tuple(centre + np.array([0.0, 0.0, 40.0]))
+            plotter.camera.up = (0.0, 1.0, 0.0)
+            plotter.camera.view_angle = float(np.degrees(2 * np.arctan(0.9 * extent / 40.0)))
+            plotter.add_text(f"{level.name}, {focus} opening ({len(loop)} vertices), surface see-through",
+                             font_size=11)
     path = folder / "template.png"
     plotter.screenshot(str(path))
     plotter.close()
@@ -1248,17 +1369,18 @@ def render_figures(template, folder: Path) -> list[Path]:
     positions = template.coarse.landmark_positions()
     labels = [str(i) for i in range(len(positions))]
     legend = "\n".join(f"{i:>2} {name}" for i, name in enumerate(template.landmark_names))
-    plotter = pv.Plotter(off_screen=True, window_size=(1600, 1400))
+    plotter = pv.Plotter(off_screen=True, window_size=(1800, 1500))
     plotter.add_mesh(poly(template.coarse), color="#e8d3c0", show_edges=True, edge_color="#b8a89a", line_width=0.4)
     plotter.add_point_labels(positions + np.array([0, 0, 0.05]), labels, point_size=12, font_size=16,
                              point_color="#d62728", text_color="black", shape_opacity=0.6,
                              render_points_as_spheres=True, always_visible=True)
-    plotter.add_text(legend, position="upper_right", font_size=9)
+    plotter.add_text(legend, position="upper_right", font_size=11)
     plotter.add_text("44 template landmarks (subject's left = _L = image right)", position="upper_left", font_size=12)
     plotter.view_xy()
     plotter.camera.zoom(1.25)
-    plotter.camera.position = tuple(np.array(plotter.camera.position) + np.array([2.5, 0, 0]))
-    plotter.camera.focal_point = tuple(np.array(plotter.camera.focal_point) + np.array([2.5, 0, 0]))
+    shift = np.array([0.22 * np.ptp(template.coarse.neutral[:, 0]), 0.0, 0.0])
+    plotter.camera.position = tuple(np.array(plotter.camera.position) + shift)
+    plotter.camera.focal_point = tuple(np.array(plotter.camera.focal_point) + shift)
     path = folder / "landmarks.png"
     plotter.screenshot(str(path))
     plotter.close()
