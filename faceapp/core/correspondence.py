@@ -46,6 +46,7 @@ class SurfaceMatches:
     barycentric  : (m, 3) float  position in that triangle (zeros for a point cloud)
     distances    : (m,) float    distance from the query point
     on_boundary  : (m,) bool     the match lies on the target's open boundary
+    unoriented   : the normals' signs are arbitrary (a point cloud's estimated normals)
     """
 
     points: FloatArray
@@ -55,6 +56,7 @@ class SurfaceMatches:
     barycentric: FloatArray
     distances: FloatArray
     on_boundary: BoolArray
+    unoriented: bool = False
 
     def __len__(self) -> int:
         return len(self.points)
@@ -135,6 +137,7 @@ class SurfaceIndex:
             from faceapp.core.geometry import point_cloud_normals
 
             self.vertex_normals = normals if normals is not None else point_cloud_normals(self.vertices, CLOUD_NEIGHBOURS)
+            self.normals_estimated = normals is None
             self.face_normals = self.vertex_normals
             self._tree = cKDTree(self.vertices)
             self.boundary_vertex = self._cloud_boundary()
@@ -142,6 +145,7 @@ class SurfaceIndex:
         else:
             from faceapp.core.geometry import triangle_normals, vertex_normals
 
+            self.normals_estimated = False
             self.face_normals = triangle_normals(self.vertices, f)
             self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f)
             self._mark_boundary()
@@ -216,7 +220,7 @@ class SurfaceIndex:
                 points=self.vertices[index], normals=self.vertex_normals[index],
                 face_normals=self.vertex_normals[index], triangles=np.full(len(q), -1, np.int64),
                 barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
-                on_boundary=self.boundary_vertex[index])
+                on_boundary=self.boundary_vertex[index], unoriented=self.normals_estimated)
         import trimesh
 
         k = min(self.candidates, self._tree.n)
@@ -263,11 +267,16 @@ def compatible_matches(matches: SurfaceMatches, query_points, query_normals, max
     query_points  : (m, 3) float  the points that were matched (template vertices)
     query_normals : (m, 3) float  their unit normals
     max_distance  : longest accepted match, in the target's units (a fraction of the face size)
+
+    A point cloud's estimated normals have no reliable sign (a flat patch has no inside), so
+    for its matches the angle is taken between lines, not directions.
     """
     qn = as_points(query_normals, "query normals")
     if len(qn) != len(matches):
         raise ValueError("query normals must have one row per match")
     cos = np.einsum("ij,ij->i", qn, matches.normals)
+    if matches.unoriented:
+        cos = np.abs(cos)
     keep = (matches.distances <= max_distance) & (cos >= np.cos(np.radians(max_angle_degrees)))
     if not keep_boundary:
         keep &= ~matches.on_boundary

@@ -314,7 +314,12 @@ class _Clock:
 
 
 def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[SurfaceIndex, bool]:
-    """The index with its normals reversed when most close matches face against the template's."""
+    """The index with its normals reversed when most close matches face against the template's.
+
+    (Not for a point cloud with estimated normals: those are matched as unoriented lines.)
+    """
+    if getattr(index, "normals_estimated", False):
+        return index, False
     matches = index.closest(points)
     near = matches.distances <= max_distance
     if near.sum() < 10:

@@ -1,0 +1,167 @@
+"""Closest points, metrics and the registration generator (yields, cancels, deterministic)."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from faceapp.core import metrics
+from faceapp.core.correspondence import SurfaceIndex, compatible_matches, surface_samples
+from faceapp.core.nonrigid import RegistrationOptions, RegistrationResult, register, register_iter
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import ground_truth  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def template():
+    from faceapp.io.template import load_template
+
+    return load_template()
+
+
+@pytest.fixture(scope="module")
+def case(template):
+    return ground_truth.make_case("remesh5k_A", template)
+
+
+# ---------------------------------------------------------------------- correspondence
+@pytest.mark.parametrize("subdivisions", [1, 4])
+def test_surface_index_is_exact_on_sparse_and_dense_meshes(subdivisions):
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    keep = sphere.vertices[sphere.faces].mean(axis=1)[:, 2] < 0.5         # open: a boundary loop
+    mesh = trimesh.Trimesh(sphere.vertices, sphere.faces[keep], process=False)
+    index = SurfaceIndex(mesh.vertices, mesh.faces)
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(3000, 3))
+    q *= rng.uniform(0.7, 1.3, (3000, 1)) / np.linalg.norm(q, axis=1, keepdims=True)
+    matches = index.closest(q)
+    _, distance, _ = trimesh.proximity.closest_point(mesh, q)
+    np.testing.assert_allclose(matches.distances, distance, atol=1e-9)
+    # matches beyond the cut land on the boundary, the others do not
+    assert matches.on_boundary[q[:, 2] > 0.9].all()
+    assert not matches.on_boundary[(q[:, 2] < 0.0)].any()
+    np.testing.assert_allclose(np.linalg.norm(matches.normals, axis=1), 1.0)
+
+
+def test_surface_samples_are_deterministic_and_cover_every_triangle():
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    a, ta = surface_samples(sphere.vertices, sphere.faces, 5000)
+    b, tb = surface_samples(sphere.vertices, sphere.faces, 5000)
+    np.testing.assert_array_equal(a, b)
+    assert set(np.unique(ta)) == set(range(len(sphere.faces)))
+    assert len(a) >= 5000 * 0.9
+
+
+def test_point_cloud_index_estimates_normals_and_boundary():
+    rng = np.random.default_rng(1)
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 60), np.linspace(-1, 1, 60)), -1).reshape(-1, 2)
+    points = np.column_stack([grid, 0.05 * np.sin(grid[:, 0])]) + rng.normal(0, 1e-3, (len(grid), 3))
+    index = SurfaceIndex(points)
+    assert index.is_points
+    assert np.abs(index.vertex_normals[:, 2]).min() > 0.9
+    edge = (np.abs(grid) > 0.98).any(axis=1)
+    inner = (np.abs(grid) < 0.9).all(axis=1)
+    assert index.boundary_vertex[edge].mean() > 0.8
+    assert index.boundary_vertex[inner].mean() < 0.05
+    matches = index.closest(points[inner][:10] + [0, 0, 0.01])
+    keep = compatible_matches(matches, points[inner][:10], np.tile([0, 0, 1.0], (10, 1)), 0.1)
+    assert keep.all()
+    far = compatible_matches(matches, points[inner][:10], np.tile([0, 0, 1.0], (10, 1)), 0.001)
+    assert not far.any()
+
+
+# ---------------------------------------------------------------------- metrics
+def test_face_size_and_summaries():
+    lm = np.array([[0, 0, 0], [3, 4, 0], [1, 1, 12.0]])
+    assert metrics.face_size(lm) == pytest.approx(13.0)
+    s = metrics.error_summary(np.arange(101.0), 10.0)
+    assert s["mean"] == pytest.approx(5.0) and s["max"] == pytest.approx(10.0) and s["p95"] == pytest.approx(9.5)
+
+
+def test_flipped_triangles_ignore_global_rotation_and_count_real_flips():
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v, f = sphere.vertices, sphere.faces
+    from scipy.spatial.transform import Rotation
+
+    turned = v @ Rotation.from_euler("x", 180, degrees=True).as_matrix().T * 7.0
+    assert metrics.flipped_triangles(v, turned, f) == 0
+    folded = v.copy()
+    top = folded[:, 2] > 0.8
+    folded[top, 0] *= -1.0                     # mirror the cap: its triangles turn over
+    assert metrics.flipped_triangles(v, folded, f) > 0
+    collapsed = v.copy()
+    collapsed[f[0]] = collapsed[f[0][0]]
+    assert metrics.flipped_triangle_mask(v, collapsed, f)[0]
+
+
+# ---------------------------------------------------------------------- the generator
+def test_register_iter_yields_every_stage_and_returns_the_result(case, template):
+    index = SurfaceIndex.from_mesh(case.mesh)
+    generator = register_iter(index, case.landmarks, template)
+    steps = []
+    while True:
+        try:
+            steps.append(next(generator))
+        except StopIteration as stop:
+            result = stop.value
+            break
+    stages = [s.stage for s in steps]
+    assert stages[0] == "rigid" and "affine" in stages and "coarse" in stages and stages[-1] == "dense"
+    assert stages == sorted(stages, key=["rigid", "affine", "coarse", "dense"].index)
+    for s in steps:
+        level = template.coarse if s.level == "coarse" else template.dense
+        assert s.vertices.shape == (level.n_vertices, 3)
+    # yielded arrays are fresh copies: changing one changes nothing else
+    steps[-1].vertices[:] = 0
+    assert isinstance(result, RegistrationResult)
+    assert np.abs(result.dense).max() > 0
+    assert result.iterations["coarse"] == sum(s.stage == "coarse" for s in steps)
+    assert result.dense.shape == (template.dense.n_vertices, 3)
+    assert set(result.timings_s) == {"rigid", "affine", "nonrigid_coarse", "nonrigid_dense"}
+    assert result.landmark_residuals.max() < 0.02
+
+
+def test_register_iter_can_be_cancelled_between_yields(case, template):
+    index = SurfaceIndex.from_mesh(case.mesh)
+    generator = register_iter(index, case.landmarks, template)
+    seen = []
+    for step in generator:
+        seen.append(step.stage)
+        if step.stage == "coarse":
+            generator.close()
+            break
+    assert seen[-1] == "coarse" and "dense" not in seen
+    with pytest.raises(StopIteration):
+        next(generator)
+
+
+def test_registration_is_deterministic(case, template):
+    options = RegistrationOptions(dense=False)
+    a = register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template, options)
+    b = register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template, options)
+    np.testing.assert_array_equal(a.coarse, b.coarse)
+    np.testing.assert_array_equal(a.dense, b.dense)
+
+
+def test_options_are_validated():
+    with pytest.raises(ValueError, match="smoothness"):
+        RegistrationOptions(smoothness="rubber")
+    with pytest.raises(ValueError, match="coarse schedule"):
+        RegistrationOptions(coarse_schedule=())
+    options = RegistrationOptions(coarse_schedule=((10, 10, 3),))
+    assert options.coarse_schedule[0].stiffness == 10
+    assert replace(options, smoothness="membrane").smoothness == "membrane"
+
+
+@pytest.mark.parametrize("smoothness", ["membrane", "edge_length"])
+def test_other_smoothness_terms_fit_too(case, template, smoothness):
+    options = RegistrationOptions(smoothness=smoothness, dense=False)
+    result = register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template, options)
+    error = metrics.correspondence_errors(result.coarse, case.true_positions["coarse"]) / case.face_size
+    assert np.percentile(error, 95) < 0.05
