@@ -295,6 +295,62 @@ def draw_edges(image, view, depth, vertices, edges, tolerance: float, min_pixels
     return True
 
 
+def relief_image(depth: np.ndarray, pixel_size: float, light=(-0.35, 0.75, 0.55), curvature: float = 0.5,
+                 smooth: float = 2.0) -> np.ndarray:
+    """(h, w, 3) uint8 grey shading computed from the depth buffer alone: a raking light from
+    above (``light`` in camera coordinates: x right, y up, z to the viewer) plus the depth's
+    Laplacian (ridges bright, creases dark, weighted by ``curvature``; the depth is smoothed by a
+    Gaussian of ``smooth`` pixels first), so subtle relief such as
+    a lip's vermilion border or a lid margin stands out where plain shading hides it."""
+    d = np.asarray(depth, dtype=np.float64)
+    empty = ~np.isfinite(d)
+    if empty.all():
+        return np.zeros(d.shape + (3,), np.uint8)
+    from scipy.ndimage import gaussian_filter
+
+    filled = np.where(empty, np.nanmax(d), d)
+    if smooth > 0:  # hide the facets of a coarse triangulation
+        filled = gaussian_filter(filled, smooth)
+    gy, gx = np.gradient(filled, pixel_size)
+    normal = np.stack([gx, -gy, np.ones_like(gx)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    l = np.asarray(light, dtype=np.float64)
+    shade = np.clip(normal @ (l / np.linalg.norm(l)), 0.0, 1.0)
+    lap = -(np.roll(filled, 1, 0) + np.roll(filled, -1, 0) + np.roll(filled, 1, 1) + np.roll(filled, -1, 1) - 4 * filled)
+    lap /= pixel_size
+    scale = np.percentile(np.abs(lap[~empty]), 95) + 1e-12
+    value = 0.15 + 0.75 * shade + curvature * 0.25 * np.clip(lap / scale, -1.0, 1.0)
+    value = np.clip(value, 0.0, 1.0)
+    value[empty] = 0.0
+    return (np.repeat(value[..., None], 3, axis=-1) * 255).astype(np.uint8)
+
+
+def draw_depth_steps(image, depth: np.ndarray, step: float, color=(0, 255, 255)) -> int:
+    """Mark the pixels where the depth jumps by more than ``step`` to a neighbour on the near
+    side of the jump (a lid over the eyeball, a lip over the mouth gap, a silhouette): such
+    steps are where lid margins and lip contact lines are. Returns the number of pixels marked."""
+    d = np.where(np.isfinite(depth), depth, np.inf)
+    near = np.zeros(d.shape, bool)
+    for axis in (0, 1):
+        a = np.take(d, np.arange(d.shape[axis] - 1), axis=axis)
+        b = np.take(d, np.arange(1, d.shape[axis]), axis=axis)
+        both = np.isfinite(a) & np.isfinite(b)
+        with np.errstate(invalid="ignore"):
+            jump = both & (np.abs(np.where(both, a - b, 0.0)) > step)
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (0, 1)
+        near |= np.pad(jump & (a < b), pad)
+        pad[axis] = (1, 0)
+        near |= np.pad(jump & (b < a), pad)
+    if near.any():
+        pixels = np.asarray(image).copy()
+        pixels[near] = color
+        from PIL import Image
+
+        image.paste(Image.fromarray(pixels))
+    return int(near.sum())
+
+
 def caption(image, text: str, size: int = 14):
     from PIL import ImageDraw
 
@@ -358,6 +414,7 @@ def render_sheet(mesh: Mesh, landmarks: LandmarkSet, title: str = "", view: str 
             image, depth = renderer.render(v)
             tile = Image.fromarray(image)
             draw_edges(tile, v, depth, mesh.vertices, mesh.edges, tolerance + v.pixel_size, min_pixels=12.0)
+            draw_depth_steps(tile, depth, 0.01 * frame.size + 2 * v.pixel_size)
             draw_landmarks(tile, v, depth, names, points, tolerance + v.pixel_size, radius=5.0,
                            label_size=14, index_of=index_of)
             caption(tile, label)

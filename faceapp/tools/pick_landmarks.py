@@ -32,7 +32,7 @@ import numpy as np
 
 from faceapp.core.landmarks import LandmarkSet
 from faceapp.core.mesh import Mesh
-from faceapp.tools.landmark_sheet import (FaceFrame, caption, draw_edges, draw_landmarks, face_frame, font,
+from faceapp.tools.landmark_sheet import (FaceFrame, caption, draw_depth_steps, draw_edges, draw_landmarks, relief_image, face_frame, font,
                                           load_target_mesh, parse_vector, save_png, template_landmarks,
                                           view_for)
 
@@ -204,18 +204,25 @@ def draw_grid(image, step: int = 50, tick: int = 10):
 
 
 def render_pick_view(mesh: Mesh, view, landmarks: LandmarkSet, title: str = "", labels: str = "index",
-                     edges: bool = False, vertex_ids: bool = False):
+                     edges: bool = False, vertex_ids: bool = False, steps: float = 0.0, shading: str = "plain"):
     """The rendering of ``view`` with the grid and the placed landmarks, as a PIL image
-    (optionally the mesh edges and vertex indices too)."""
+    (optionally the mesh edges and vertex indices too; depth steps over ``steps`` world units in cyan)."""
     from PIL import Image
 
     from faceapp.io.render_views import ViewRenderer
 
     with ViewRenderer(mesh, size=view.width) as renderer:
         image, depth = renderer.render(view)
+    if shading == "relief":
+        # smooth over about one triangle so that facets do not show as relief
+        e = mesh.edges
+        spacing = float(np.median(np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1))) if len(e) else 0.0
+        image = relief_image(depth, view.pixel_size, smooth=float(np.clip(0.35 * spacing / view.pixel_size, 1.5, 15.0)))
     picture = Image.fromarray(image)
     if edges or vertex_ids:
         draw_edges(picture, view, depth, mesh.vertices, mesh.edges, 3 * view.pixel_size, vertex_ids=vertex_ids)
+    if steps > 0:
+        draw_depth_steps(picture, depth, steps + 2 * view.pixel_size)
     draw_grid(picture)
     if len(landmarks):
         names, _ = template_landmarks()
@@ -248,9 +255,13 @@ def main(argv=None) -> int:
     parser.add_argument("--labels", choices=("index", "name", "none"), default="index")
     parser.add_argument("--edges", action="store_true", help="draw the mesh edges")
     parser.add_argument("--vertex-ids", action="store_true", help="draw the mesh edges and vertex indices")
+    parser.add_argument("--steps", type=float, default=0.01,
+                        help="mark depth steps larger than this fraction of the face size in cyan (0: off; default 0.01)")
+    parser.add_argument("--shading", choices=("plain", "relief"), default="plain",
+                        help="relief: raking light and curvature from the depth buffer (shows lip borders, lid margins)")
     parser.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
                         help="set a top-level extra of the landmark file (e.g. placed_by=hand-checked)")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
 
     from faceapp.errors import FaceappError
     from faceapp.io.atomic import atomic_write_text
@@ -292,8 +303,13 @@ def main(argv=None) -> int:
         image_path = Path(args.image) if args.image else out.with_suffix(".view.png")
         missing = [n for n in names if n not in landmarks]
         title = f"{path.name}: {len(landmarks)} placed" + (f", {len(missing)} missing" if missing else "")
+        step = 0.0
+        if args.steps > 0:
+            step = args.steps * face_frame(landmarks if len(landmarks) >= 3 else None, mesh.vertices,
+                                           None if len(landmarks) >= 3 else "+z").size
         picture = render_pick_view(mesh, view, landmarks, title, labels=args.labels, edges=args.edges,
-                                   vertex_ids=args.vertex_ids)
+                                   vertex_ids=args.vertex_ids, steps=step,
+                                   shading=args.shading)
         save_png(picture, image_path, colors=224)
         camera_path = image_path.with_suffix(".camera.json")
         atomic_write_text(camera_path, json.dumps(view_to_dict(view), indent=1) + "\n")
