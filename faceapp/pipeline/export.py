@@ -163,75 +163,80 @@ def export_animation(target_mesh: Mesh, shape_names: Sequence[str], target_delta
              "frames": n_frames, "video": 3 * n_frames, "curves": 1}
     tracker = _Progress(progress, units["evaluate"] + sum(units[f] for f in formats))
     result = ExportResult(out_dir=Path(out_dir))
-    motion = None
+    glb_name = f"{safe_file_stem(name)}.glb"
+    motion = None  # per-vertex movement, to guess the video's front when none is given
     if target_deltas is not None and "video" in formats and front is None:
         motion = np.linalg.norm(np.asarray(target_deltas, dtype=np.float32), axis=2).sum(axis=0)
 
+    frame_files: list[Path] = []
+    video_files: list[Path] = []
+    seconds = {name: 0.0 for name in ("evaluate", *formats)}
     with staging_folder(out_dir) as staging:
-        evaluated: dict[str, np.ndarray] = {}
-        if needs_frames:
-            start = time.perf_counter()
-            for clip in clip_list:
-                check_cancelled(cancel)
-                evaluated[clip.name] = _evaluate(evaluator, weights[clip.name][1], cancel)
-                tracker.step(clip.frames, f"evaluated {clip.name}")
-            result.seconds["evaluate"] = time.perf_counter() - start
-            if motion is None and mode == "direct" and "video" in formats and front is None:
-                stacked = np.concatenate(list(evaluated.values()))
-                motion = np.linalg.norm(stacked - evaluator.neutral, axis=2).sum(axis=0)
-
-        if "glb" in formats:
+        if "glb" in formats and mode == "indirect":  # needs no frames: write it first
             check_cancelled(cancel)
             start = time.perf_counter()
-            glb_path = staging / f"{safe_file_stem(name)}.glb"
-            if mode == "indirect":
-                animations = {clip.name: weights[clip.name] for clip in clip_list}
-                summary = write_glb(glb_path, target_mesh, shape_names, target_deltas, animations, name=name)
-            else:
-                target_names, frame_deltas, animations = _frame_targets(clip_list, evaluated, evaluator.neutral)
-                summary = write_glb(glb_path, target_mesh, target_names, frame_deltas, animations, name=name)
-            result.files["glb"] = [result.out_dir / glb_path.name]
-            result.details["glb"] = {"vertices": summary.n_vertices, "triangles": summary.n_triangles,
-                                     "morph_targets": summary.n_targets, "sparse_targets": summary.n_sparse_targets,
-                                     "animations": list(summary.animations), "bytes": summary.n_bytes}
-            result.seconds["glb"] = time.perf_counter() - start
+            animations = {clip.name: weights[clip.name] for clip in clip_list}
+            summary = write_glb(staging / glb_name, target_mesh, shape_names, target_deltas, animations, name=name)
+            seconds["glb"] += time.perf_counter() - start
             tracker.step(units["glb"], "wrote the glb")
-
         if "frames" in formats:
-            start = time.perf_counter()
             (staging / "frames").mkdir()
-            files = []
-            for clip in clip_list:
-                written = write_frames(staging / "frames" / stems[clip.name], target_mesh, evaluated[clip.name],
-                                       clip.frames, frame_formats, fps=clip.fps,
-                                       metadata={"clip": clip.name, "mode": mode},
-                                       progress=tracker.sub(1.0), cancel=cancel)
-                files += [result.out_dir / "frames" / stems[clip.name] / p.name for p in written]
-            result.files["frames"] = files
-            result.seconds["frames"] = time.perf_counter() - start
-
         if "video" in formats:
-            start = time.perf_counter()
             (staging / "video").mkdir()
-            files = []
-            for clip in clip_list:
-                check_cancelled(cancel)
+        direct_frames: dict[str, np.ndarray] = {}
+        for clip in clip_list:  # one clip's frames in memory at a time
+            if not needs_frames:
+                break
+            check_cancelled(cancel)
+            start = time.perf_counter()
+            evaluated = _evaluate(evaluator, weights[clip.name][1], cancel)
+            seconds["evaluate"] += time.perf_counter() - start
+            tracker.step(clip.frames, f"evaluated {clip.name}")
+            if "frames" in formats:
+                start = time.perf_counter()
+                written = write_frames(staging / "frames" / stems[clip.name], target_mesh, evaluated, clip.frames,
+                                       frame_formats, fps=clip.fps, metadata={"clip": clip.name, "mode": mode},
+                                       progress=tracker.sub(1.0), cancel=cancel)
+                frame_files += [result.out_dir / "frames" / stems[clip.name] / p.name for p in written]
+                seconds["frames"] += time.perf_counter() - start
+            if "video" in formats:
+                start = time.perf_counter()
+                if motion is None and front is None:
+                    motion = np.linalg.norm(evaluated - evaluator.neutral, axis=2).sum(axis=0)
                 video_path = staging / "video" / f"{stems[clip.name]}.mp4"
-                write_video(video_path, target_mesh, evaluated[clip.name], clip.fps, clip.frames, front=front,
-                            up=up, focus=focus, motion=motion, size=video_size,
-                            progress=tracker.sub(3.0), cancel=cancel)
-                files.append(result.out_dir / "video" / video_path.name)
-            result.files["video"] = files
-            result.seconds["video"] = time.perf_counter() - start
-
+                write_video(video_path, target_mesh, evaluated, clip.fps, clip.frames, front=front, up=up,
+                            focus=focus, motion=motion, size=video_size, progress=tracker.sub(3.0), cancel=cancel)
+                video_files.append(result.out_dir / "video" / video_path.name)
+                seconds["video"] += time.perf_counter() - start
+            if mode == "direct" and "glb" in formats:
+                direct_frames[clip.name] = evaluated
+            del evaluated
+        if "glb" in formats and mode == "direct":
+            check_cancelled(cancel)
+            start = time.perf_counter()
+            target_names, frame_deltas, animations = _frame_targets(clip_list, direct_frames, evaluator.neutral)
+            direct_frames.clear()
+            summary = write_glb(staging / glb_name, target_mesh, target_names, frame_deltas, animations, name=name)
+            seconds["glb"] += time.perf_counter() - start
+            tracker.step(units["glb"], "wrote the glb")
         if "curves" in formats:
             check_cancelled(cancel)
             start = time.perf_counter()
             written = write_curves(staging / "curves", clip_map, curve_formats, cancel=cancel)
             result.files["curves"] = [result.out_dir / "curves" / p.name for p in written]
-            result.seconds["curves"] = time.perf_counter() - start
+            seconds["curves"] += time.perf_counter() - start
             tracker.step(units["curves"], "wrote the curves")
         check_cancelled(cancel)
+    if "glb" in formats:
+        result.files["glb"] = [result.out_dir / glb_name]
+        result.details["glb"] = {"vertices": summary.n_vertices, "triangles": summary.n_triangles,
+                                 "morph_targets": summary.n_targets, "sparse_targets": summary.n_sparse_targets,
+                                 "animations": list(summary.animations), "bytes": summary.n_bytes}
+    if "frames" in formats:
+        result.files["frames"] = frame_files
+    if "video" in formats:
+        result.files["video"] = video_files
+    result.seconds = {key: value for key, value in seconds.items() if key != "evaluate" or needs_frames}
     return result
 
 
