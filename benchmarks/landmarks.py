@@ -80,10 +80,11 @@ def _true_landmarks_from_file(path: Path, names) -> np.ndarray | None:
 def _row(name, kind, errors, confidence, seconds, views, note=""):
     if errors is None:
         return (f"{name:28s} {kind:9s} {'-':>6s} {'-':>6s} {'-':>6s} {'-':>5s} "
-                f"{np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
+                f"{int(np.count_nonzero(confidence < FLAG)):5d} {np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
     miss = int(np.count_nonzero((errors > BAD) & (confidence >= FLAG)))
+    flagged = int(np.count_nonzero(confidence < FLAG))
     return (f"{name:28s} {kind:9s} {100 * np.median(errors):5.2f}% {100 * np.percentile(errors, 95):5.2f}% "
-            f"{100 * errors.max():5.2f}% {miss:5d} {np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
+            f"{100 * errors.max():5.2f}% {miss:5d} {flagged:5d} {np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
 
 
 def main(argv=None) -> int:
@@ -106,9 +107,9 @@ def main(argv=None) -> int:
     warm = load_mesh(shared_data_dir() / "targets" / "mediapipe-canonical" / "canonical_face_model.obj").mesh
     propose_landmarks(warm)
     print(f"start-up (models + first off-screen context): {time.perf_counter() - start:.2f} s")
-    header = (f"{'target':28s} {'kind':9s} {'median':>6s} {'p95':>6s} {'max':>6s} {'flag-':>5s} "
+    header = (f"{'target':28s} {'kind':9s} {'median':>6s} {'p95':>6s} {'max':>6s} {'flag-':>5s} {'flag-':>5s} "
               f"{'conf':>6s} {'time':>6s} {'views':>5s}")
-    print(header + "\n" + f"{'':28s} {'':9s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'median':>6s} {'s':>6s}")
+    print(header + "\n" + f"{'':28s} {'':9s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'ged':>5s} {'median':>6s} {'s':>6s}")
     worst_lines = []
     summary: dict[str, list] = {"human": [], "stylised": []}
     times = []

@@ -142,26 +142,31 @@ class BackProjection:
     residual: np.ndarray
 
 
-def back_project(view: OrthoView, points, depth, tolerance: float) -> BackProjection:
-    """Lift detector points to 3D through the depth buffer, the detector's depth filling gaps.
+def back_project(view: OrthoView, points, depth, tolerance: float, expected=None) -> BackProjection:
+    """Lift detector points to 3D through the depth buffer, an expected depth filling gaps.
 
-    The detector's relative depth ``z`` is put in world units by a robust line fit
-    ``buffer = a * z * pixel_size + b`` over the points whose pixel shows the surface (``a``
-    kept in [0.5, 2]); a point is visible when its buffer depth is within ``tolerance``
-    (world units) of that line, otherwise (background, or occluded by e.g. the nose in a
-    turned view) it is placed at the line's depth.
+    ``expected`` (world units along ``view.forward``, any offset) is the depth each point
+    should have: by default the detector's own relative depth ``z * pixel_size``; better, the
+    depth of a fitted face model (:func:`estimate_view` passes the posed canonical face). It
+    is put on the buffer's scale by a robust line fit ``buffer = a * expected + b`` over the
+    points whose pixel shows the surface (``a`` kept in [0.5, 2]); a point is visible when its
+    buffer depth is within ``tolerance`` (world units) of that line, otherwise (background,
+    or occluded by e.g. the nose in a turned view) it is placed at the line's depth.
 
-    points : (m, 3) float detector points (x, y pixels, z relative)
-    depth  : (h, w) float depth buffer
+    points   : (m, 3) float detector points (x, y pixels, z relative)
+    depth    : (h, w) float depth buffer
+    expected : (m,) float or None
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (m, 3), got {points.shape}")
     hit = sample_depth(depth, points[:, :2])
-    z = points[:, 2] * view.pixel_size
+    z = points[:, 2] * view.pixel_size if expected is None else np.asarray(expected, dtype=np.float64)
+    if z.shape != (len(points),):
+        raise ValueError(f"expected must have shape ({len(points)},), got {z.shape}")
     has = np.isfinite(hit)
     if has.sum() < 3:
-        predicted = np.full(len(points), view.distance) + z
+        predicted = np.full(len(points), view.distance) + z - float(np.mean(z))
     else:
         a, b = _robust_line(z[has], hit[has], tolerance)
         predicted = a * z + b
@@ -275,6 +280,8 @@ class ViewEstimate:
     pose        : Similarity    canonical face -> world
     frontality  : float         cosine between the face's outward axis and the view's
     quality     : float         score x max(frontality, 0): the view ranking
+    model_residual : (p,) float distance of each point to the posed canonical face, as a
+                                fraction of the face size (large on faces unlike a human one)
     """
 
     observation: Observation
@@ -284,6 +291,7 @@ class ViewEstimate:
     pose: object
     frontality: float
     quality: float
+    model_residual: np.ndarray
 
     @property
     def face_size(self) -> float:
@@ -303,15 +311,23 @@ def estimate_view(observation: Observation, surface, canonical, tolerance: float
     if tolerance is None:
         extent = float(np.ptp(points[:, :2], axis=0).max()) * view.pixel_size
         tolerance = 0.04 * extent
+    # first pass: the detector's own depth tells which pixels show the point; then again with
+    # the depth of the canonical face posed on that first estimate (the detector's z is only
+    # loosely related to the real depth: correlation about 0.5 measured on rendered faces)
     lifted = back_project(view, points, observation.depth, tolerance)
     matches = surface.closest(lifted.positions)
-    weights = np.where(lifted.visible, 1.0, 0.05)
-    pose = face_pose(matches.points, canonical, weights)
+    pose = face_pose(matches.points, canonical, np.where(lifted.visible, 1.0, 0.05))
+    expected = view.project(pose.apply(canonical))[:, 2]
+    lifted = back_project(view, points, observation.depth, tolerance, expected=expected)
+    matches = surface.closest(lifted.positions)
+    pose = face_pose(matches.points, canonical, np.where(lifted.visible, 1.0, 0.05))
     out_axis, _ = pose_axes(pose)
     frontality = float(-out_axis @ view.forward)
+    size = float(np.linalg.norm(np.ptp(matches.points, axis=0)))
+    residual = np.linalg.norm(matches.points - pose.apply(canonical), axis=1) / max(size, 1e-300)
     return ViewEstimate(observation=observation, positions=matches.points, normals=matches.normals,
                         visible=lifted.visible, pose=pose, frontality=frontality,
-                        quality=float(observation.score * max(frontality, 0.0)))
+                        quality=float(observation.score * max(frontality, 0.0)), model_residual=residual)
 
 
 @dataclass(frozen=True, eq=False)
@@ -422,7 +438,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     views += used
     if used:
         log.append(f"consensus of {used + 1} views: median spread {100 * float(np.median(spread)):.2f}% of face size")
-    confidence = point_confidence(chosen, spread if used else None)
+    confidence = point_confidence(chosen, spread if used else None, normals=normals)
     return DetectionResult(estimate=chosen, positions=positions, normals=normals, spread=spread,
                            confidence=confidence, views=views, refined=first is not None, log=tuple(log))
 
@@ -505,18 +521,28 @@ def refine_estimate(observer: Observer, estimate: ViewEstimate, surface, canonic
     return estimate, None, 1, [line, "  refine: rejected (worse detection or large jump)"]
 
 
-def point_confidence(estimate: ViewEstimate, spread=None, spread_scale: float = 0.03) -> np.ndarray:
-    """(p,) float in [0, 1]: how far each detector point can be trusted.
+def point_confidence(estimate: ViewEstimate, spread=None, *, normals=None, spread_scale: float = 0.035,
+                     residual_scale: float = 0.05) -> np.ndarray:
+    """(p,) float in [0, 1]: how far each detector point can be trusted (below 0.5: check it).
 
-    detector score x view frontality x visibility (0.3 when its pixel shows something else)
-    x surface facing (the surface normal against the view; grazing points are unreliable)
-    x agreement between views, ``exp(-(spread / spread_scale)^2)``, when ``spread`` is given.
+    The product of
+    - the face: ``(score x frontality - 0.3) / 0.5`` clipped to [0, 1] (a confident frontal
+      detection gives 1; the rough detections of stylised faces, score ~0.5, about 0.4);
+    - visibility: 0.7 when the point's pixel shows another surface or the background;
+    - facing: ``|n . view| / 0.3`` clipped to [0.6, 1] (points on surfaces seen edge-on);
+    - agreement between views: ``exp(-(spread / spread_scale)^2)`` when ``spread`` is given
+      (1% of the face size -> 0.92, 3% -> 0.48);
+    - likeness to a human face: ``exp(-(max(r - 0.02, 0) / residual_scale)^2)`` with ``r`` the
+      distance to the posed canonical face (human faces measure 1.5-3%, stylised ones 5-25%).
+    Fractions are of the face size. ``normals`` (p, 3) override the estimate's own normals.
     """
     view = estimate.observation.view
-    facing = np.abs(estimate.normals @ view.forward)
-    facing = np.clip(facing / 0.4, 0.2, 1.0)
-    visibility = np.where(estimate.visible, 1.0, 0.3)
-    confidence = estimate.observation.score * np.clip(estimate.frontality, 0.0, 1.0) * visibility * facing
+    face = np.clip((estimate.observation.score * max(estimate.frontality, 0.0) - 0.3) / 0.5, 0.0, 1.0)
+    normals = estimate.normals if normals is None else np.asarray(normals, dtype=np.float64)
+    facing = np.clip(np.abs(normals @ view.forward) / 0.3, 0.6, 1.0)
+    visibility = np.where(estimate.visible, 1.0, 0.7)
+    likeness = np.exp(-(np.clip(estimate.model_residual - 0.02, 0.0, None) / residual_scale) ** 2)
+    confidence = face * visibility * facing * likeness
     if spread is not None:
         confidence = confidence * np.exp(-(np.asarray(spread, dtype=np.float64) / spread_scale) ** 2)
     return np.clip(confidence, 0.0, 1.0)

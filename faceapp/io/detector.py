@@ -1,7 +1,7 @@
 """The 2D face-landmark detector: MediaPipe's BlazeFace + Face Mesh models run on LiteRT.
 
 Two TensorFlow Lite models shipped in ``resources/detector/`` (Apache-2.0, from the
-``mediapipe`` 0.10.21 wheel; see its README and docs/adr/0002-landmark-detector-runtime.md):
+``mediapipe`` 0.10.21 wheel; see its README and docs/adr/0007-landmark-detection.md):
 
 - ``face_detection_short_range.tflite`` (BlazeFace short range): 128 x 128 RGB in [-1, 1],
   896 SSD anchors, a box and six key points (eyes, nose tip, mouth, ear tragions) per anchor;

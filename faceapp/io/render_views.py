@@ -25,9 +25,8 @@ _AMBIENT = 0.15
 
 
 def _import_pyvista():
-    import pyvista as pv
+    import pyvista as pv  # every plotter here is created with off_screen=True (never the global switch)
 
-    pv.OFF_SCREEN = True
     return pv
 
 
