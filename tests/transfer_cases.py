@@ -112,3 +112,64 @@ def relative_errors(predicted, truth):
     largest = np.maximum(size.max(axis=-1), 1e-300)
     rel = error.mean(axis=-1) / np.maximum(size.mean(axis=-1), 1e-300)
     return rel, np.percentile(error, 95, axis=-1) / largest, np.percentile(error, 99, axis=-1) / largest
+
+
+def template_uvs(level) -> np.ndarray:
+    """(n, 2) float: ICT texture coordinates at every vertex of a template level.
+
+    Each template vertex lies in a triangle of the ICT face (its embedding); its UV is that
+    triangle's corner UVs (the ICT face region has no UV seams) at the same barycentric weights.
+    """
+    mesh = ict_neutral_mesh()
+    corners = mesh.triangle_corners[np.asarray(level.ict_triangles)]
+    uv = mesh.uvs[mesh.face_uvs[corners]]                                   # (n, 3, 2)
+    return np.einsum("nk,nkc->nc", np.asarray(level.ict_barycentric), uv)
+
+
+def ict_vertex_uvs() -> np.ndarray:
+    """(26719, 2) float: one UV per ICT vertex (the first corner's; NaN for vertices on a seam)."""
+    mesh = ict_neutral_mesh()
+    uv = np.full((mesh.n_vertices, 2), np.nan)
+    first = np.full(mesh.n_vertices, -1)
+    order = np.arange(len(mesh.face_vertices))[::-1]
+    first[mesh.face_vertices[order]] = mesh.face_uvs[order]
+    seen = first >= 0
+    uv[seen] = mesh.uvs[first[seen]]
+    # a vertex whose corners use different UVs sits on a seam
+    spread = np.zeros(mesh.n_vertices)
+    np.maximum.at(spread, mesh.face_vertices, np.abs(mesh.uvs[mesh.face_uvs] - uv[mesh.face_vertices]).max(axis=1))
+    uv[spread > 1e-9] = np.nan
+    return uv
+
+
+def ict_lip_sides(radius: float = 2.5) -> tuple[np.ndarray, np.ndarray]:
+    """ICT face vertices of the upper and of the lower lip, from the ICT mesh's own topology.
+
+    The ICT face region's mouth loop is split at its two corners (leftmost and rightmost loop
+    vertices); every face vertex within ``radius`` cm (along the surface) of the loop belongs to
+    the lip whose half of the loop is geodesically nearer, and clearly so (1.5 times: beside the
+    corners the skin belongs to neither lip). The lips meet only at the corners, so this needs no
+    geometry from the template or from the mapping under test.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    face = ict_narrow_face()
+    loops = face.boundary_loops
+    centre_y = -3.4  # the mouth loop is the loop around the lips (ICT cm, Y up)
+    mouth = min(loops, key=lambda loop: abs(face.vertices[loop, 1].mean() - centre_y) + abs(face.vertices[loop, 0].mean()))
+    x = face.vertices[mouth, 0]
+    corners = mouth[[np.argmin(x), np.argmax(x)]]
+    rest = np.setdiff1d(mouth, corners)
+    mid_y = face.vertices[corners, 1].mean()
+    upper_half = rest[face.vertices[rest, 1] > mid_y]
+    lower_half = rest[face.vertices[rest, 1] <= mid_y]
+    e = face.edges
+    length = np.linalg.norm(face.vertices[e[:, 0]] - face.vertices[e[:, 1]], axis=1)
+    n = face.n_vertices
+    graph = sp.csr_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n))
+    d_up = dijkstra(graph, directed=False, indices=upper_half, min_only=True)
+    d_low = dijkstra(graph, directed=False, indices=lower_half, min_only=True)
+    upper = np.flatnonzero((1.5 * d_up < d_low) & (d_up <= radius))
+    lower = np.flatnonzero((1.5 * d_low < d_up) & (d_low <= radius))
+    return upper, lower
