@@ -126,3 +126,20 @@ def test_bad_requests(animated, tmp_path):
     with pytest.raises(ExportError, match="does not exist"):
         write_frames(tmp_path / "no" / "x", mesh, frames)
     assert frame_file_name(0, "obj", 12000) == "frame_00001.obj"
+
+
+def test_shapes_export(animated, tmp_path):
+    from faceapp.io.export_frames import write_shapes
+
+    mesh, frames = animated
+    deltas = np.stack([frames[3] - mesh.vertices, frames[5] - mesh.vertices])
+    written = write_shapes(tmp_path / "shapes", mesh, ["AU9", "AU10"], deltas, formats=("obj", "ply"))
+    assert sorted(p.name for p in written) == ["AU10.obj", "AU10.ply", "AU9.obj", "AU9.ply"]
+    back = load_mesh(tmp_path / "shapes" / "AU10.ply").mesh
+    assert np.allclose(back.vertices, mesh.vertices + deltas[1], atol=1e-12)
+    manifest = json.loads((tmp_path / "shapes" / "manifest.json").read_text())
+    assert manifest["shapes"]["AU9"] == ["AU9.obj", "AU9.ply"]
+    with pytest.raises(ExportError, match="same file name"):
+        write_shapes(tmp_path / "x", mesh, ["a/b", "a_b"], deltas)
+    with pytest.raises(ExportError, match="shape deltas have shape"):
+        write_shapes(tmp_path / "x", mesh, ["a"], deltas)

@@ -34,7 +34,7 @@ def test_all_formats_in_one_job(case, tmp_path):
     fractions = []
     result = export_animation(mesh, names, deltas, clips, out, EXPORT_FORMATS, fps=12, frames=5,
                               progress=lambda f, m: fractions.append(f), front=(0, 0, 1), video_size=(96, 96))
-    assert sorted(p.name for p in out.iterdir()) == ["curves", "face.glb", "frames", "video"]
+    assert sorted(p.name for p in out.iterdir()) == ["curves", "face.glb", "frames", "shapes", "video"]
     assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
     # glb: six... here two clips of five keyframes, one morph target per shape
     assert_valid_gltf(out / "face.glb")
@@ -53,6 +53,9 @@ def test_all_formats_in_one_job(case, tmp_path):
     assert list(document["samples"]) == ["happiness", "anger"]
     assert document["samples"]["anger"]["fps"] == 12
     assert set(result.files) == set(EXPORT_FORMATS)
+    smile = parse_obj((out / "shapes" / "mouthSmile_L.obj").read_text())[0]
+    assert np.allclose(smile.vertices, mesh.vertices + deltas[names.index("mouthSmile_L")], atol=1e-9)
+    assert len(result.files["shapes"]) == 2 * len(names)  # OBJ and PLY
     assert all(path.exists() for paths in result.files.values() for path in paths)
     assert result.details["glb"]["animations"] == ["happiness", "anger"]
     assert not [p for p in out.iterdir() if p.name.startswith(".")], "staging left behind"

@@ -172,3 +172,42 @@ def write_frames(folder, mesh: Mesh, frames: Iterable[np.ndarray], count: int | 
         (temp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
         check_cancelled(cancel)
     return [folder / name for row in names for name in row]
+
+
+def write_shapes(folder, mesh: Mesh, shape_names, deltas, formats: Iterable[str] = ("obj",), *,
+                 progress: Progress | None = None, cancel: Cancel | None = None) -> list[Path]:
+    """Write every shape at full weight (``neutral + delta_k``) as ``<shape name>.obj``/``.ply``.
+
+    The target's own topology and vertex order, like the frames; ``folder`` is replaced as a
+    whole, with a ``manifest.json`` naming the file of each shape.
+    """
+    from faceapp.io.export_support import safe_file_stem
+
+    formats = tuple(dict.fromkeys(f.lower() for f in formats))
+    unknown = [f for f in formats if f not in FRAME_FORMATS]
+    if unknown or not formats:
+        raise ExportError(f"shape formats must be among {', '.join(FRAME_FORMATS)}, got {', '.join(unknown) or 'none'}")
+    shape_names = [str(s) for s in shape_names]
+    deltas = np.asarray(deltas)
+    if deltas.shape != (len(shape_names),) + mesh.vertices.shape:
+        raise ExportError(f"shape deltas have shape {deltas.shape}, expected ({len(shape_names)}, {mesh.n_vertices}, 3)")
+    stems = [safe_file_stem(name) for name in shape_names]
+    if len(set(stems)) != len(stems):
+        raise ExportError("two shape names map to the same file name")
+    base = replace(mesh, normals=None, face_normals=None, vertex_normals=None)
+    writers = {"obj": _ObjFrames(base) if "obj" in formats else None,
+               "ply": _PlyFrames(base) if "ply" in formats else None}
+    files: dict[str, list[str]] = {}
+    folder = Path(folder)
+    with atomic_folder(folder) as temp:
+        for index, (name, stem) in enumerate(zip(shape_names, stems)):
+            check_cancelled(cancel)
+            positions = mesh.vertices + deltas[index]
+            files[name] = []
+            for fmt in formats:
+                (temp / f"{stem}.{fmt}").write_bytes(_frame_bytes(positions, fmt, writers))
+                files[name].append(f"{stem}.{fmt}")
+            report(progress, index + 1, len(shape_names), f"shape {name}")
+        manifest = {"schema": "faceapp-shapes", "version": 1, "shapes": files, "vertices": mesh.n_vertices}
+        (temp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    return [folder / name for row in files.values() for name in row]

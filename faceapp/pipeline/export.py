@@ -9,6 +9,7 @@ exactly as it was. Layout of ``out_dir``::
     frames/<clip>/frame_0001.obj     (and .ply) every frame, the target's own topology and order
     video/<clip>.mp4                 off-screen render, exactly ``frames`` frames at ``fps``
     curves/<clip>.csv, curves.json   the sampled AU curves (and their parameters)
+    shapes/<shape>.obj               every shape at full weight on the target (indirect mode)
 
 Indirect mode (the default) blends the target deltas per frame. Direct mode builds each frame
 on the source and transfers it with ``frame_transfer``; its glb then holds one morph target
@@ -30,7 +31,7 @@ from faceapp.core.mesh import Mesh
 from faceapp.errors import ExportError
 from faceapp.io.export_support import Cancel, check_cancelled, safe_file_stem, staging_folder
 
-EXPORT_FORMATS = ("glb", "frames", "video", "curves")
+EXPORT_FORMATS = ("glb", "frames", "video", "curves", "shapes")
 ExportProgress = Callable[[float, str], None]
 """``progress(fraction in [0, 1], message)``."""
 
@@ -109,7 +110,7 @@ def export_animation(target_mesh: Mesh, shape_names: Sequence[str], target_delta
                     morph targets); may be None in direct mode
     clips         : {name: Clip} or Clips; their AU keys are shape names or template AU keys
                     (mapped to shapes with ``combinations``, default the template's AU table)
-    formats       : subset of ``EXPORT_FORMATS``
+    formats       : subset of ``EXPORT_FORMATS`` (frames and shapes in ``frame_formats``)
     fps, frames   : override every clip's own frame rate / frame count
     progress      : ``progress(fraction, message)``; cancel: ``cancel() -> bool`` polled often
     mode          : "indirect" (default) or "direct" (needs ``source_deltas`` (k, n, 3) and
@@ -118,7 +119,7 @@ def export_animation(target_mesh: Mesh, shape_names: Sequence[str], target_delta
     Raises ExportError (ExportCancelled when cancelled); nothing is left half-written.
     """
     from faceapp.io.export_curves import write_curves
-    from faceapp.io.export_frames import write_frames
+    from faceapp.io.export_frames import write_frames, write_shapes
     from faceapp.io.export_gltf import write_glb
     from faceapp.io.export_video import write_video
 
@@ -160,7 +161,7 @@ def export_animation(target_mesh: Mesh, shape_names: Sequence[str], target_delta
     n_frames = sum(clip.frames for clip in clip_list)
     needs_frames = "frames" in formats or "video" in formats or (mode == "direct" and "glb" in formats)
     units = {"evaluate": n_frames if needs_frames else 0, "glb": max(n_frames // 4, 1),
-             "frames": n_frames, "video": 3 * n_frames, "curves": 1}
+             "frames": n_frames, "video": 3 * n_frames, "curves": 1, "shapes": max(len(shape_names) // 4, 1)}
     tracker = _Progress(progress, units["evaluate"] + sum(units[f] for f in formats))
     result = ExportResult(out_dir=Path(out_dir))
     glb_name = f"{safe_file_stem(name)}.glb"
@@ -219,6 +220,14 @@ def export_animation(target_mesh: Mesh, shape_names: Sequence[str], target_delta
             summary = write_glb(staging / glb_name, target_mesh, target_names, frame_deltas, animations, name=name)
             seconds["glb"] += time.perf_counter() - start
             tracker.step(units["glb"], "wrote the glb")
+        if "shapes" in formats:
+            if target_deltas is None:
+                raise ExportError("the shapes export needs the target deltas of every shape")
+            start = time.perf_counter()
+            written = write_shapes(staging / "shapes", target_mesh, shape_names, target_deltas, frame_formats,
+                                   progress=tracker.sub(units["shapes"] / max(len(shape_names), 1)), cancel=cancel)
+            result.files["shapes"] = [result.out_dir / "shapes" / p.name for p in written]
+            seconds["shapes"] += time.perf_counter() - start
         if "curves" in formats:
             check_cancelled(cancel)
             start = time.perf_counter()
