@@ -373,7 +373,8 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
                  min_quality: float = 0.3, good_enough: float = 0.6, max_turn_degrees: float = 50.0,
                  max_jump: float = 0.08, max_views: int = 60,
-                 jitter_degrees: float = 10.0, search_size: int | None = None) -> DetectionResult:
+                 jitter_degrees: float = 10.0, jitter_views: int = 2,
+                 search_size: int | None = None) -> DetectionResult:
     """Find the most frontal confident face view of a target and read the detector's points off it.
 
     1. whole-object views (:func:`candidate_views`: world axes, then principal axes, four up
@@ -383,8 +384,10 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
        estimated face normal, roll corrected, zoomed onto the face;
     3. the search stops at the first refined view of ``good_enough`` quality, else keeps the
        best after all candidates (at most ``max_views`` renderings);
-    4. the kept view and four views turned by ``jitter_degrees`` around it are merged
-       (:func:`view_consensus`); their spread measures how well each point is determined;
+    4. the kept view and ``jitter_views`` views turned by ``jitter_degrees`` around it are
+       merged (:func:`view_consensus`); their spread measures how well each point is
+       determined (measured: 2 turned views, left and right, are as accurate as 4 and the
+       merge itself changes the error little; its value is the agreement measure);
     5. per-point confidence (:func:`point_confidence`).
 
     observer  : view -> Observation or None (renders the target and runs the detector)
@@ -434,7 +437,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     chosen, first = best
     log.append(f"kept: score {chosen.observation.score:.3f} frontality {chosen.frontality:.3f} after {views} views")
     positions, normals, spread, used = view_consensus(observer, chosen, surface, canonical, size,
-                                                      angle_degrees=jitter_degrees)
+                                                      angle_degrees=jitter_degrees, turns=jitter_views)
     views += used
     if used:
         log.append(f"consensus of {used + 1} views: median spread {100 * float(np.median(spread)):.2f}% of face size")
@@ -444,8 +447,9 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
 
 
 def view_consensus(observer: Observer, estimate: ViewEstimate, surface, canonical, size: int, *,
-                   angle_degrees: float = 10.0):
-    """Re-observe a kept view turned by ``angle_degrees`` left, right, up and down, and merge.
+                   angle_degrees: float = 10.0, turns: int = 4):
+    """Re-observe a kept view turned by ``angle_degrees`` left and right (``turns`` = 2), and
+    up and down (``turns`` = 4), and merge.
 
     The detector's points move a little from view to view; the per-coordinate median of the
     views where a point is visible (the kept view always counts) averages that noise out,
@@ -461,7 +465,7 @@ def view_consensus(observer: Observer, estimate: ViewEstimate, surface, canonica
     if angle_degrees > 0:
         view = estimate.observation.view
         face_size = estimate.face_size
-        for axis in (view.up, view.right):
+        for axis in (view.up, view.right)[:max(1, min(2, turns // 2))]:
             for sign in (1.0, -1.0):
                 turned = _turn_view(view, axis, sign * np.radians(angle_degrees))
                 used += 1

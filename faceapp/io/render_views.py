@@ -176,7 +176,7 @@ class ViewRenderer:
             if key != self._local_key:
                 if "local" in self._actors:
                     self._plotter.remove_actor(self._actors.pop("local")[0])
-                which = np.asarray(self._centres.query_ball_point(view.center, extent), dtype=np.int64)
+                which = np.asarray(self._centres.query_ball_point(view.center, 0.8 * extent), dtype=np.int64)
                 if len(which) == 0:
                     return "full"
                 self._actors["local"] = self._add(which, self._spacing)
