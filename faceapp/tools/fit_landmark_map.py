@@ -2,6 +2,7 @@
 
     python -m faceapp.tools.fit_landmark_map            # rewrite the map
     python -m faceapp.tools.fit_landmark_map --check    # only report the errors
+    python -m faceapp.tools.fit_landmark_map --figure docs/detector_landmark_map.png
 
 The starting point is the documented MediaPipe <-> 68-point correspondence (one or two Face
 Mesh points per Multi-PIE landmark; sources in the file). Measured on rendered ICT faces,
@@ -104,7 +105,11 @@ def fit_entry(points: np.ndarray, truth: np.ndarray, sizes: np.ndarray, triangle
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="report errors, do not rewrite the map")
+    parser.add_argument("--figure", metavar="PNG", help="only draw the current map on the canonical face")
     args = parser.parse_args(argv)
+    if args.figure:
+        map_figure(args.figure)
+        return 0
 
     from faceapp.io.atomic import atomic_write_text
     from faceapp.io.detector import LANDMARK_MAP, detector_dir, load_canonical_face
@@ -146,6 +151,36 @@ def main(argv=None) -> int:
     atomic_write_text(path, format_landmark_map(document))
     print(f"wrote {path.name}")
     return 0
+
+
+def map_figure(path, size: int = 720) -> None:
+    """Draw the map on the detector's canonical face: documented points (red rings), fitted
+    landmarks (green dots), with their names; a PNG for checking the correspondence by eye."""
+    from PIL import Image, ImageDraw
+
+    from faceapp.core.landmark_detection import OrthoView, frame_target, map_landmarks
+    from faceapp.io.detector import load_canonical_face, load_landmark_map
+    from faceapp.io.render_views import ViewRenderer
+
+    canonical = load_canonical_face()
+    landmark_map = load_landmark_map()
+    document = json.loads((__import__("faceapp").resources_dir() / "detector" / "landmark_map.json").read_text())
+    center, radius, framing = frame_target(canonical.vertices)
+    view = OrthoView.looking(center, [0, 0, -1], [0, 1, 0], 2.1 * framing / size, size, 1.5 * radius)
+    with ViewRenderer(canonical, size=size) as renderer:
+        image, _ = renderer.render(view)
+    picture = Image.fromarray(image)
+    draw = ImageDraw.Draw(picture)
+    fitted = view.project(map_landmarks(canonical.vertices, landmark_map.indices, landmark_map.weights))
+    for entry, point in zip(document["landmarks"], fitted):
+        documented = view.project(canonical.vertices[entry["documented"]].mean(axis=0)[None])[0]
+        x, y = documented[:2]
+        draw.ellipse([x - 4, y - 4, x + 4, y + 4], outline=(220, 30, 30), width=2)
+        x, y = point[:2]
+        draw.line([documented[0], documented[1], x, y], fill=(250, 250, 60), width=1)
+        draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=(20, 200, 60))
+    draw.text((8, 8), "red: documented MediaPipe point   green: fitted landmark", fill=(255, 255, 255))
+    picture.save(path)
 
 
 def format_landmark_map(document: dict) -> str:
