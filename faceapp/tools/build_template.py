@@ -1,32 +1,44 @@
 """Build the template face resources (``resources/template/``) from the ICT-FaceKit data.
 
-    python -m faceapp.tools.build_template [--data DIR] [--out DIR]
+    python -m faceapp.tools.build_template [--data DIR] [--out DIR] [--figures docs]
 
 ``--data`` is the ICT-FaceKit folder (default: ``faceapp.shared_data_dir() / "ict-facekit"``),
-``--out`` the output folder (default: ``faceapp.resources_dir() / "template"``). The build is
-deterministic (fixed seeds, no timing-dependent steps): a rebuild gives the same arrays.
+``--out`` the output folder (default: ``faceapp.resources_dir() / "template"``), ``--figures``
+also renders ``template.png`` and ``landmarks*.png`` (off-screen pyvista). The build is
+deterministic (fixed seed, no timing-dependent steps): a rebuild gives the same arrays.
 
 How the template is made (see also resources/template/README.md):
 
 1. **Face mask.** The ICT *narrow face area* (vertices 0..6705, polygons 0..6559, all quads),
-   fan-triangulated. It is one connected disk with four boundary loops: the outer rim, the two
-   eye openings and the mouth opening. Its openings lie a little inside the visible lid margin
-   and lip contact line (the lids and lips roll inward there); the region is kept as ICT
-   defines it because every expression shape moves those inner lid and lip surfaces.
+   fan-triangulated: one connected disk with four boundary loops, the outer rim (ears, neck
+   and scalp excluded), the two eye openings and the mouth opening. ICT's openings lie a
+   little inside the visible lid margin and lip contact line: the lids roll 2 rings inward
+   toward the eyeball and the lips 7-8 rings into the mouth. The region is kept as ICT defines
+   it (the brief's choice) because the expression shapes move those inner lid and lip surfaces
+   (jawOpen, mouthFunnel, mouthRoll*, eyeBlink show them). Consequence: no Multi-PIE landmark
+   vertex lies on an opening loop (eye landmarks are 2 rings outside the eye loops, the inner
+   eye corners 7, the mouth corners 13), so every landmark is an interior point of the
+   template, embedded by barycentric coordinates.
 2. **Flat domain.** The holes are closed with a fan each and the closed disk gets a least
-   squares conformal map (LSCM, Levy et al. 2002) to the plane; conformal means angles are kept,
-   so a well-shaped triangulation in the plane is well shaped on the face.
+   squares conformal map (LSCM, Levy et al. 2002) to the plane, pinned at the nose tip and chin;
+   a few creased quads at the mouth corners fold under LSCM and are re-solved with Tutte
+   weights. Conformal means angles are kept, so a good triangulation in the plane is good on
+   the face.
 3. **Vertices.** Every boundary loop is resampled at a spacing ``h(x)`` that is finer near the
    openings (lids and lips matter most for expressions); interior vertices are a centroidal
-   Voronoi tessellation (Lloyd iterations over dense surface samples, weighted so that the
-   cells have the 3D size ``h``) with the boundary samples fixed.
-4. **Triangles.** A Delaunay triangulation of the flat vertex positions, without the triangles
-   in the holes or outside the rim; each vertex gets its position on the ICT surface (the ICT
-   triangle that holds it and barycentric coordinates), so the coarse template lies exactly
-   on the ICT neutral.
-5. **Dense level.** One midpoint subdivision (coarse vertices first, then one vertex per
-   coarse edge in sorted edge order); each new vertex is projected onto the ICT neutral
-   (boundary ones onto their ICT boundary polyline) and embedded the same way.
+   Voronoi tessellation (Lloyd iterations over dense surface samples, in the 3D metric, with
+   the nearest site searched among flat neighbours only so cells never jump across the lips),
+   boundary samples fixed.
+4. **Triangles.** A constrained Delaunay triangulation of the flat positions (boundary
+   segments recovered by flips, holes and outside removed by flood fill), then 3D Delaunay
+   edge flips and tangential relaxation on the ICT surface; interior vertices of the few
+   slivers left at the creased mouth corners are dropped and the step redone. Each vertex
+   keeps its ICT triangle and barycentric coordinates, so the coarse level lies exactly on
+   the ICT neutral.
+5. **Dense level.** One midpoint subdivision (coarse vertices first, then one vertex per coarse
+   edge in sorted edge order); each new interior vertex is moved onto the ICT face (the surface
+   point on the edge's bisector plane nearest to its midpoint, then a light tangential
+   relaxation), each new boundary vertex onto its ICT boundary polyline.
 6. **Data.** Neutral and the 55 expression deviations (53 + cheekRaiser_L/R) are sampled
    through the embeddings; 44 landmarks (Multi-PIE 17..59 and the chin point 8) get their
    closest point on each level; the AU table follows the ICT README's FACS mapping.
@@ -640,7 +652,7 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
     segments = np.concatenate([np.stack([loop, np.roll(loop, -1)], axis=1) for loop in loops_out.values()])
     embedding = Embedding(np.concatenate([e.triangle for e in boundary_embeddings] + [interior_embedding.triangle]),
                           np.vstack([e.barycentric for e in boundary_embeddings] + [interior_embedding.barycentric]))
-    for _ in range(CLEANUP_ROUNDS + 1):
+    for cleanup in range(CLEANUP_ROUNDS + 1):
         points_xyz, points_uv = embedding.evaluate(v, tri), embedding.evaluate(uv, tri)
         triangles = constrained_delaunay(points_uv, segments, hole_ghosts)
         triangles = domain_triangles(triangles, segments, points_uv, region_locator, first_fill)
@@ -653,7 +665,7 @@ def build_coarse(source: SourceFace, target_vertices: int = TARGET_COARSE_VERTIC
             triangles = flip_to_delaunay_3d(triangles, points_xyz, points_uv, segments)
         # the creased mouth corners can still hold a sliver: drop its interior vertex and redo
         drop = sliver_vertices(points_xyz, triangles, n_boundary, CLEANUP_MIN_ANGLE)
-        if len(drop) == 0:
+        if len(drop) == 0 or cleanup == CLEANUP_ROUNDS:
             break
         keep = np.setdiff1d(np.arange(len(points_uv)), drop)
         embedding = Embedding(embedding.triangle[keep], embedding.barycentric[keep])
@@ -671,6 +683,17 @@ def facing(xyz, triangles, source: SourceFace, embedding: Embedding) -> FloatArr
     under = ict_normals[embedding.triangle[triangles]].sum(axis=1)
     under /= np.maximum(np.linalg.norm(under, axis=1, keepdims=True), 1e-300)
     return np.einsum("ij,ij->i", triangle_normals(xyz, triangles), under)
+
+
+def triangle_min_angles(xyz, triangles) -> FloatArray:
+    """(t,) float: smallest angle of every triangle, degrees."""
+    p = xyz[triangles]
+    out = []
+    for i in range(3):
+        u, w = p[:, (i + 1) % 3] - p[:, i], p[:, (i + 2) % 3] - p[:, i]
+        cos = np.einsum("ij,ij->i", u, w) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1))
+        out.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return np.min(out, axis=0)
 
 
 def folds(embedding: Embedding, triangles, source: SourceFace, region_uv) -> np.ndarray:
@@ -798,7 +821,10 @@ def constrained_delaunay(points, segments, ghosts) -> IntArray:
     triangles = Delaunay(np.vstack([p, ghosts]) if len(ghosts) else p).simplices
     triangles = triangles[(triangles < n).all(axis=1)].astype(np.int64)
     triangles[signed_areas_2d(p, triangles) < 0] = triangles[signed_areas_2d(p, triangles) < 0][:, [0, 2, 1]]
-    for a, b in np.asarray(segments).tolist():
+    existing = set(_edge_key(triangles[:, [0, 1, 2]].ravel(), triangles[:, [1, 2, 0]].ravel(), n).tolist())
+    segments = np.asarray(segments)
+    missing = ~np.isin(_edge_key(segments[:, 0], segments[:, 1], n), list(existing))
+    for a, b in segments[missing].tolist():
         for _ in range(50):
             table = _edge_triangles(triangles)
             if _edge_key(a, b, n) in table:
@@ -857,10 +883,26 @@ def domain_triangles(triangles, segments, points, locator: PlanarLocator, first_
     return t[np.isin(label, inside_labels)]
 
 
-def _angle_at(p, a, b, c) -> float:
-    """Angle at ``a`` in triangle (a, b, c) of 3D points ``p``."""
-    u, w = p[b] - p[a], p[c] - p[a]
-    return float(np.arccos(np.clip(np.dot(u, w) / (np.linalg.norm(u) * np.linalg.norm(w)), -1.0, 1.0)))
+def _opposite_angles(xyz, apex, c, d) -> FloatArray:
+    """(m,) float: angle at ``apex`` in triangles (apex, c, d) of 3D points ``xyz``."""
+    u, w = xyz[c] - xyz[apex], xyz[d] - xyz[apex]
+    cos = np.einsum("ij,ij->i", u, w) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1))
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def _shared_edges(triangles, n: int):
+    """Edges used by two triangles: (keys, t0, k0, t1, k1) with k the corner opposite the edge,
+    and the set of every edge key."""
+    t = np.asarray(triangles)
+    count = len(t)
+    corner = np.repeat(np.arange(3), count)
+    tri = np.tile(np.arange(count), 3)
+    key = _edge_key(t[tri, (corner + 1) % 3], t[tri, (corner + 2) % 3], n)
+    order = np.argsort(key, kind="stable")
+    ordered = key[order]
+    same = np.flatnonzero(ordered[1:] == ordered[:-1])
+    i0, i1 = order[same], order[same + 1]
+    return ordered[same], tri[i0], corner[i0], tri[i1], corner[i1], set(ordered.tolist())
 
 
 def flip_to_delaunay_3d(triangles, xyz, uv, segments, max_passes: int = 50) -> IntArray:
@@ -871,30 +913,28 @@ def flip_to_delaunay_3d(triangles, xyz, uv, segments, max_passes: int = 50) -> I
     """
     t = np.array(triangles, dtype=np.int64)
     n = len(xyz)
-    constrained = set(_edge_key(np.asarray(segments)[:, 0], np.asarray(segments)[:, 1], n).tolist())
+    constrained = _edge_key(np.asarray(segments)[:, 0], np.asarray(segments)[:, 1], n)
     for _ in range(max_passes):
-        table = _edge_triangles(t)
+        keys, t0, k0, t1, k1, existing = _shared_edges(t, n)
+        c, d = keys // n, keys % n
+        e, f = t[t0, k0], t[t1, k1]
+        total = _opposite_angles(xyz, e, c, d) + _opposite_angles(xyz, f, c, d)
+        candidates = np.flatnonzero((total > np.pi + 1e-9) & ~np.isin(keys, constrained))
+        candidates = candidates[np.argsort(-total[candidates], kind="stable")]  # worst first
         touched = np.zeros(len(t), bool)
         flips = 0
-        for key in sorted(table):
-            users = table[key]
-            if len(users) != 2 or key in constrained:
+        for i in candidates.tolist():
+            if touched[t0[i]] or touched[t1[i]]:
                 continue
-            (t0, k0), (t1, k1) = users
-            if touched[t0] or touched[t1]:
+            ci, di, ei, fi = int(c[i]), int(d[i]), int(e[i]), int(f[i])
+            if int(_edge_key(ei, fi, n)) in existing or not _convex_quad(uv, ci, ei, di, fi):
                 continue
-            c, d = divmod(key, n)
-            e, f = int(t[t0, k0]), int(t[t1, k1])
-            if _angle_at(xyz, e, c, d) + _angle_at(xyz, f, c, d) <= np.pi + 1e-9:
-                continue
-            if _edge_key(e, f, n) in table or not _convex_quad(uv, c, e, d, f):
-                continue
-            # keep the orientation: t0 = (..., c, d order) ; rebuild both as counter-clockwise in uv
-            new = np.array([[e, f, c], [f, e, d]])
+            new = np.array([[ei, fi, ci], [fi, ei, di]])
             wrong = signed_areas_2d(uv, new) < 0
             new[wrong] = new[wrong][:, [0, 2, 1]]
-            t[t0], t[t1] = new
-            touched[[t0, t1]] = True
+            t[t0[i]], t[t1[i]] = new
+            touched[[t0[i], t1[i]]] = True
+            existing.add(int(_edge_key(ei, fi, n)))
             flips += 1
         if flips == 0:
             break
@@ -987,6 +1027,69 @@ def project_near(points, seeds, source: SourceFace, rings) -> Embedding:
     return Embedding(candidate[first], bary / bary.sum(axis=1, keepdims=True))
 
 
+def project_on_bisector(a, b, seeds, source: SourceFace, rings) -> Embedding:
+    """For each edge (a, b): the point of the ICT face on the edge's bisector plane nearest to
+    the edge's midpoint, searched among the ICT triangles near ``seeds``.
+
+    Unlike the plain closest point, it stays equally far from both ends, so a midpoint over a
+    tight fold (mouth corners, nostrils) cannot slide toward one end and leave thin triangles.
+    Falls back to the closest point when no nearby triangle crosses the plane.
+
+    a, b  : (m, 3) float edge ends
+    seeds : (m, s) int ICT triangles near each edge
+    """
+    import trimesh
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    middle = 0.5 * (a + b)
+    axis = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+    seeds = np.asarray(seeds, dtype=np.int64).reshape(len(a), -1)
+    blocks = [rings[seeds[:, column]].tocoo() for column in range(seeds.shape[1])]
+    query = np.concatenate([blk.row for blk in blocks]).astype(np.int64)
+    candidate = np.concatenate([blk.col for blk in blocks]).astype(np.int64)
+    corners = source.vertices[source.triangles[candidate]]  # (k, 3, 3)
+    side = np.einsum("kcd,kd->kc", corners - middle[query][:, None, :], axis[query])  # signed distances
+    crossings = []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        si, sj = side[:, i], side[:, j]
+        crosses = (si * sj <= 0) & (si != sj)
+        t = np.where(crosses, si / np.where(si != sj, si - sj, 1.0), 0.0)
+        point = corners[:, i] + t[:, None] * (corners[:, j] - corners[:, i])
+        crossings.append(np.where(crosses[:, None], point, np.nan))
+    crossings = np.stack(crossings, axis=1)  # (k, 3, 3): up to two valid crossing points
+    valid = ~np.isnan(crossings[..., 0])
+    straddles = valid.sum(axis=1) >= 2
+    first = np.argmax(valid, axis=1)
+    last = 2 - np.argmax(valid[:, ::-1], axis=1)
+    rows = np.arange(len(candidate))
+    p, q = crossings[rows, first], crossings[rows, last]
+    d = q - p
+    length2 = np.einsum("ij,ij->i", d, d)
+    m = middle[query]
+    t = np.clip(np.einsum("ij,ij->i", np.nan_to_num(m - p), np.nan_to_num(d)) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    point = p + t[:, None] * d
+    distance = np.where(straddles, np.linalg.norm(np.nan_to_num(point - m, nan=np.inf), axis=1), np.inf)
+    order = np.lexsort((candidate, distance, query))
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(query[order])) + 1])
+    best = order[starts]
+    result_triangle = np.full(len(a), -1, dtype=np.int64)
+    result_triangle[query[best]] = np.where(np.isfinite(distance[best]), candidate[best], -1)
+    result_point = np.zeros((len(a), 3))
+    result_point[query[best]] = point[best]
+    missing = np.flatnonzero(result_triangle < 0)
+    found = np.flatnonzero(result_triangle >= 0)
+    out_triangle = result_triangle.copy()
+    bary = np.zeros((len(a), 3))
+    if len(found):
+        bary[found] = trimesh.triangles.points_to_barycentric(
+            source.vertices[source.triangles[result_triangle[found]]], result_point[found])
+    if len(missing):
+        fallback = project_near(middle[missing], seeds[missing], source, rings)
+        out_triangle[missing], bary[missing] = fallback.triangle, fallback.barycentric
+    bary = np.clip(bary, 0.0, None)
+    return Embedding(out_triangle, bary / bary.sum(axis=1, keepdims=True))
+
+
 def project_to_loop(points, loop_xyz, start: FloatArray, stop: FloatArray) -> FloatArray:
     """Closest points on the closed ICT polyline ``loop_xyz`` (k, 3), each searched only on the
     arc from loop position ``start`` to ``stop`` (segment + fraction, increasing, may wrap).
@@ -1026,7 +1129,7 @@ def build_dense(source: SourceFace, coarse: dict):
     d_tri, edges, stencil = midpoint_subdivision(c_tri, n)
     midpoint = 0.5 * (c_xyz[edges[:, 0]] + c_xyz[edges[:, 1]])
     ends = coarse["embedding"].triangle[edges]
-    embedding = project_near(midpoint, ends, source, coarse["rings"])
+    embedding = project_on_bisector(c_xyz[edges[:, 0]], c_xyz[edges[:, 1]], ends, source, coarse["rings"])
     triangle, bary = embedding.triangle.copy(), embedding.barycentric.copy()
     edge_index = {(int(a), int(b)): i for i, (a, b) in enumerate(edges.tolist())}
     loops = {}
@@ -1217,7 +1320,7 @@ def build(data: Path) -> dict:
     return {"arrays": arrays, "metadata": metadata, "landmarks": landmarks, "aus": au_table(names)}
 
 
-README = """# Template face resources (derived from ICT-FaceKit, MIT)
+README_TEMPLATE = """# Template face resources (derived from ICT-FaceKit, MIT)
 
 Built by `python -m faceapp.tools.build_template` from the ICT-FaceKit data in
 `../shared/data/ict-facekit/` (see that module's docstring for the method). Everything here is
@@ -1241,8 +1344,28 @@ difference 30% of its norm): about 14% stronger (rms) on the cheek and lower lid
 cheekSquint's small motion above the eye (3% of cheekSquint's energy lies above the eyes,
 0.3% of cheekRaiser's). Both are kept so a user can pick either.
 
+The face mask is ICT's narrow face area (ears, neck and scalp excluded); its eye and mouth
+openings lie a little inside the visible lid margin and lip line (the inner lid and lip
+surfaces are part of the template because the expressions move them), so the 44 landmarks
+are interior points of the template (barycentric in a triangle of each level).
+
+| level | vertices | triangles | rim / mouth / eye_L / eye_R vertices | min angle | 1st percentile | median min angle | max aspect |
+|---|---|---|---|---|---|---|---|
+{rows}
+
 Load them with `faceapp.io.template.load_template()`; do not edit by hand (rebuild instead).
 """
+
+
+def readme_text(metadata: dict) -> str:
+    """The resources' README with the counts and triangle quality of this build."""
+    rows = []
+    for name, info in metadata["levels"].items():
+        q, b = info["quality"], info["boundary_vertices"]
+        rows.append(f"| {name} | {info['vertices']:,} | {info['triangles']:,} | {b['rim']} / {b['mouth']} / "
+                    f"{b['eye_L']} / {b['eye_R']} | {q['min_angle']:.1f} deg | {q['min_angle_p1']:.1f} deg | "
+                    f"{q['min_angle_median']:.1f} deg | {q['aspect_max']:.2f} |")
+    return README_TEMPLATE.replace("{rows}", "\n".join(rows))
 
 
 def write_resources(result: dict, out: Path, data: Path) -> list[Path]:
@@ -1272,7 +1395,7 @@ def write_resources(result: dict, out: Path, data: Path) -> list[Path]:
                   "units cm, +Y up, +Z forward")
         written.append(atomic_write_text(out / f"neutral_{level}.obj", format_obj(mesh, header=header)))
     written.append(atomic_write_text(out / "LICENSE-ICT-FaceKit.txt", (Path(data) / "LICENSE").read_text()))
-    written.append(atomic_write_text(out / "README.md", README))
+    written.append(atomic_write_text(out / "README.md", readme_text(result["metadata"])))
     return written
 
 
