@@ -127,12 +127,18 @@ def test_rim_and_openings_are_where_they_belong(template):
         assert centre["eye_L"][0] > 0 > centre["eye_R"][0]  # subject's left is +X
         assert centre["mouth"][1] < min(centre["eye_L"][1], centre["eye_R"][1])
         assert len(level.rim) > max(len(loop) for loop in level.openings.values())
+        # the rim runs counter-clockwise seen from the front, starting at the chin's midline
+        p = v[level.rim][:, :2]
+        assert np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]) > 0
+        assert abs(v[level.rim[0], 0]) < 1e-6 and v[level.rim[0], 1] == v[level.rim, 1].min()
         for name, loop in level.openings.items():
             upper, lower = level.opening_sides[f"{name}_upper"], level.opening_sides[f"{name}_lower"]
             assert set(upper) | set(lower) == set(loop)
             assert upper[0] == lower[0] == loop[np.argmin(v[loop, 0])]
             assert upper[-1] == lower[-1] == loop[np.argmax(v[loop, 0])]
             assert len(set(upper) & set(lower)) == 2
+            # an opening loop starts at its -X corner and runs along the upper side first
+            assert loop[0] == upper[0] and loop[1] in set(upper)
             assert v[upper[1:-1], 1].mean() > v[lower[1:-1], 1].mean()
             # the sides run from the -X corner to the +X corner along the loop
             assert v[upper[-1], 0] > v[upper[0], 0]
@@ -345,3 +351,24 @@ def test_cli_info_template_text_and_errors(tmp_path):
     broken = run_cli("info", "--template", env={"FACEAPP_RESOURCES": str(tmp_path)})
     assert broken.returncode == 1
     assert broken.stderr.count("\n") == 1 and "template resources not found" in broken.stderr
+
+
+def test_opening_side_labels_separate_upper_and_lower_lips_and_lids(template):
+    for level in levels(template):
+        size = face_size(template)
+        for opening in ("mouth", "eye_L", "eye_R"):
+            labels = level.opening_side_labels(opening, radius=0.05 * size)
+            upper = level.opening_sides[f"{opening}_upper"][1:-1]
+            lower = level.opening_sides[f"{opening}_lower"][1:-1]
+            assert np.all(labels[upper] == 1) and np.all(labels[lower] == -1)
+            centre = level.neutral[level.openings[opening]].mean(axis=0)
+            near = labels != 0
+            assert 0 < near.sum() < level.n_vertices / 4
+            # labelled vertices above the opening's centre are upper, below are lower (away from the corners)
+            v = level.neutral
+            width = np.ptp(v[level.openings[opening], 0])
+            middle = near & (np.abs(v[:, 0] - centre[0]) < 0.3 * width)
+            assert np.all(labels[middle & (v[:, 1] > centre[1] + 0.01 * size) & (v[:, 2] > centre[2])] == 1)
+            assert np.all(labels[middle & (v[:, 1] < centre[1] - 0.01 * size) & (v[:, 2] > centre[2])] == -1)
+    with pytest.raises(KeyError):
+        template.coarse.opening_side_labels("nose")

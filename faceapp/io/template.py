@@ -12,7 +12,8 @@ Beyond the documented API (a superset, see docs/adr and the brief):
 
 - ``TemplateLevel.sample_ict(ict_vertices)`` evaluates the ICT embedding on any mesh with the
   ICT vertex order (an identity, an expression shape): ``(n, 3)`` positions on the level;
-- ``TemplateLevel.opening_loops`` / ``boundary_vertices`` helpers;
+- ``TemplateLevel.deviation(shape)``, ``boundary_vertices`` and ``opening_side_labels(opening,
+  radius)`` (which vertices are on the upper / lower lip or lid side of an opening);
 - ``Template.ict_region_triangles``: the ICT narrow-face triangulation ``ict_triangles``
   indexes (the fan triangulation of ICT polygons 0..6559, equal to the first rows of
   ``Mesh.triangles`` of the full ICT neutral);
@@ -108,6 +109,33 @@ class TemplateLevel:
             raise ValueError(f"ict_vertices must have shape (>= {needed}, 3), got {v.shape}")
         corners = v[self.ict_region_triangles[self.ict_triangles]]
         return np.einsum("nk,nkd->nd", self.ict_barycentric, corners)
+
+    def opening_side_labels(self, opening: str, radius: float | None = None) -> np.ndarray:
+        """(n,) int8: +1 where the upper side of ``opening`` ("mouth", "eye_L", "eye_R") is nearer
+        along the surface (shortest edge paths) than the lower side, -1 where the lower is, 0
+        beyond ``radius`` (same units as ``neutral``; default: everywhere labelled).
+
+        Lets a mapping keep a target's upper-lip or upper-lid vertices on the template's upper
+        side (and lower on lower) near the openings.
+        """
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        if opening not in self.openings:
+            raise KeyError(f"unknown opening {opening!r} (mouth, eye_L, eye_R)")
+        t = self.triangles
+        pairs = np.unique(np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1), axis=0)
+        length = np.linalg.norm(self.neutral[pairs[:, 0]] - self.neutral[pairs[:, 1]], axis=1)
+        n = self.n_vertices
+        graph = coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+        upper = self.opening_sides[f"{opening}_upper"][1:-1]
+        lower = self.opening_sides[f"{opening}_lower"][1:-1]
+        to_upper = dijkstra(graph, directed=False, indices=upper, min_only=True)
+        to_lower = dijkstra(graph, directed=False, indices=lower, min_only=True)
+        labels = np.where(to_upper < to_lower, 1, -1).astype(np.int8)
+        if radius is not None:
+            labels[np.minimum(to_upper, to_lower) > radius] = 0
+        return labels
 
     @property
     def boundary_vertices(self) -> np.ndarray:
