@@ -41,6 +41,7 @@ REGION_COLORS = {
 }
 AXES = {"+x": (1.0, 0, 0), "-x": (-1.0, 0, 0), "+y": (0, 1.0, 0), "-y": (0, -1.0, 0),
         "+z": (0, 0, 1.0), "-z": (0, 0, -1.0)}
+LOW_POLY = 3000  # close-ups of targets with at most this many vertices show the mesh edges
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf", ".vtk", ".vtp")
 
 
@@ -413,7 +414,8 @@ def render_sheet(mesh: Mesh, landmarks: LandmarkSet, title: str = "", view: str 
             v = view_for(mesh.vertices, center, frame.out, frame.up, width, panel)
             image, depth = renderer.render(v)
             tile = Image.fromarray(image)
-            draw_edges(tile, v, depth, mesh.vertices, mesh.edges, tolerance + v.pixel_size, min_pixels=12.0)
+            if mesh.n_vertices <= LOW_POLY:  # a low-poly target's edges show where its features are
+                draw_edges(tile, v, depth, mesh.vertices, mesh.edges, tolerance + v.pixel_size, min_pixels=8.0)
             draw_depth_steps(tile, depth, 0.01 * frame.size + 2 * v.pixel_size)
             draw_landmarks(tile, v, depth, names, points, tolerance + v.pixel_size, radius=5.0,
                            label_size=14, index_of=index_of)
