@@ -236,6 +236,8 @@ def candidate_views(vertices, min_angle_degrees: float = 20.0) -> list[tuple[np.
     up vectors 90 degrees apart from the same axis set. The list is ordered in rounds: first
     every direction with its most conventional up (+Y, then +Z, then +X), then the others,
     so a target in a usual orientation is found within the first few views.
+    (Diagonals between world axes were tried for stylised heads turned 45 degrees: the
+    detector's face presence stays low on them even frontally, so they only cost views.)
     """
     v = as_points(vertices, "vertices")
     centered = v - v.mean(axis=0)
@@ -371,7 +373,7 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
 
 
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
-                 min_quality: float = 0.3, good_enough: float = 0.6, max_turn_degrees: float = 50.0,
+                 min_quality: float = 0.3, try_quality: float = 0.1, good_enough: float = 0.6, max_turn_degrees: float = 50.0,
                  max_jump: float = 0.08, max_views: int = 60,
                  jitter_degrees: float = 10.0, jitter_views: int = 2,
                  search_size: int | None = None) -> DetectionResult:
@@ -379,9 +381,10 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
 
     1. whole-object views (:func:`candidate_views`: world axes, then principal axes, four up
        vectors each);
-    2. every view whose detection reaches ``min_quality`` (detector score x frontality from
-       the canonical-face pose) is refined once (:func:`refine_estimate`): looking along the
-       estimated face normal, roll corrected, zoomed onto the face;
+    2. every view whose detection reaches ``try_quality`` (detector score x frontality from
+       the canonical-face pose; a face seen three-quarters scores low) is refined once
+       (:func:`refine_estimate`): looking along the estimated face normal, roll corrected,
+       zoomed onto the face;
     3. the search stops at the first refined view of ``good_enough`` quality, else keeps the
        best after all candidates (at most ``max_views`` renderings);
     4. the kept view and ``jitter_views`` views turned by ``jitter_degrees`` around it are
@@ -397,7 +400,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     size      : image size of the refined and consensus views (pixels)
     search_size : image size of the whole-object search views (default ``size``; the face
                 detector sees 128 x 128 anyway, so smaller renders cost less for the same result)
-    Raises NoFaceFoundError when no view reaches ``min_quality``.
+    Raises NoFaceFoundError when no (refined) view reaches ``min_quality``.
     """
     canonical = as_points(canonical, "canonical")
     center, radius, frame_radius = frame_target(vertices)
@@ -419,7 +422,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
         estimate = estimate_view(observation, surface, canonical)
         if best_seen is None or estimate.quality > best_seen.quality:
             best_seen = estimate
-        if estimate.quality < min_quality:
+        if estimate.quality < try_quality:
             continue
         chosen, first, used, lines = refine_estimate(observer, estimate, surface, canonical, size,
                                                      max_turn_degrees=max_turn_degrees, max_jump=max_jump)
@@ -430,6 +433,8 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
             best = (chosen, first)
         if best[0].quality >= good_enough:
             break
+    if best is not None and best[0].quality < min_quality:
+        best = None
     if best is None:
         found = ("no face" if best_seen is None else
                  f"best face score {best_seen.observation.score:.2f}, frontality {best_seen.frontality:.2f}")
@@ -520,7 +525,9 @@ def refine_estimate(observer: Observer, estimate: ViewEstimate, surface, canonic
     jump = float(np.median(np.linalg.norm(second.positions - estimate.positions, axis=1))) / estimate.face_size
     line = (f"  refine: turned {turn:.1f} deg, score {second.observation.score:.3f} "
             f"frontality {second.frontality:.3f}, median move {100 * jump:.1f}% of face size")
-    if second.quality >= 0.8 * estimate.quality and jump <= max_jump:
+    # a large move is a jump to another face-like region unless the refined view is clearly
+    # better: then it corrects a poor first estimate (a face seen three-quarters)
+    if second.quality >= 0.8 * estimate.quality and (jump <= max_jump or second.quality >= 1.25 * estimate.quality):
         return second, estimate, 1, [line]
     return estimate, None, 1, [line, "  refine: rejected (worse detection or large jump)"]
 
