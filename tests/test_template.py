@@ -372,3 +372,16 @@ def test_opening_side_labels_separate_upper_and_lower_lips_and_lids(template):
             assert np.all(labels[middle & (v[:, 1] < centre[1] - 0.01 * size) & (v[:, 2] > centre[2])] == -1)
     with pytest.raises(KeyError):
         template.coarse.opening_side_labels("nose")
+
+
+def test_all_55_deviations_are_the_sampled_shapes(template, ict_neutral):
+    """Every stored deviation equals its ICT shape sampled through the embedding (shapes read with
+    the build's fast v-line reader, which the previous test cross-checks against parse_obj)."""
+    from faceapp.tools.build_template import read_obj_vertices
+
+    base = {level.name: level.sample_ict(ict_neutral.vertices) for level in levels(template)}
+    for shape in template.shape_names:
+        vertices = read_obj_vertices(ICT / f"{shape}.obj")
+        assert vertices.shape == ict_neutral.vertices.shape
+        for level in levels(template):
+            assert np.allclose(level.deviation(shape), level.sample_ict(vertices) - base[level.name], atol=1e-5), shape
