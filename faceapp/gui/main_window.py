@@ -95,7 +95,7 @@ class MainWindow(QMainWindow):
             self.setWindowIcon(QIcon(str(path)))
         self.target = None  # faceapp.pipeline.target.Target once a file is open
         self.target_axes = None  # (up, forward) signed axis names of the target, once estimated
-        self._orientation_worker = None
+        self._describe_worker = None
         self._closed = False
         self.template = template_face()
 
@@ -380,19 +380,21 @@ class MainWindow(QMainWindow):
         worker = create_worker(lambda: (target_summary(target), target_orientation(target)),
                                _start_thread=False)
         worker.returned.connect(lambda result: self._on_described(target, *result))
-        worker.errored.connect(lambda _error: self._on_described(target, None, None))
+        worker.errored.connect(lambda error: self._on_described(target, None, None, error))
         worker.finished.connect(lambda: self._on_worker_finished(worker))
         worker.finished.connect(lambda: RUNNING_WORKERS.discard(worker))
         RUNNING_WORKERS.add(worker)
-        self._orientation_worker = worker
+        self._describe_worker = worker
         worker.start()
 
-    def _on_described(self, target, summary, orientation) -> None:
+    def _on_described(self, target, summary, orientation, error=None) -> None:
         if target is not self.target or self._closed:  # another file was opened meanwhile
             return
-        if summary is not None:
-            self.target_labels["parts"].setText(str(summary["parts"]))
-            self.target_labels["holes"].setText(str(summary["holes"]))
+        if error is not None:
+            self.statusBar().showMessage(f"Could not describe {target.path.name}: "
+                                         f"{type(error).__name__}: {' '.join(str(error).split())}", 10000)
+        for key in ("parts", "holes"):
+            self.target_labels[key].setText(str(summary[key]) if summary is not None else "?")
         if orientation is None:
             self.target_labels["facing"].setText("unknown")
             return
@@ -405,8 +407,8 @@ class MainWindow(QMainWindow):
             self.reset_camera()
 
     def _on_worker_finished(self, worker) -> None:
-        if worker is self._orientation_worker:
-            self._orientation_worker = None
+        if worker is self._describe_worker:
+            self._describe_worker = None
             if not self._closed:
                 self.busy_bar.setVisible(False)
 
@@ -456,8 +458,8 @@ class MainWindow(QMainWindow):
 
     def closeEvent(self, event) -> None:
         self._closed = True
-        if self._orientation_worker is not None:
-            self._orientation_worker.quit()
+        if self._describe_worker is not None:
+            self._describe_worker.quit()
         settings = self._settings()
         settings.setValue("window/geometry", self.saveGeometry())
         settings.setValue("window/state", self.saveState())
