@@ -100,7 +100,8 @@ class ViewRenderer:
         self._camera.parallel_projection = True
         self._points = mesh.is_points
         self._vertices = mesh.vertices
-        self._normals = mesh.vertex_normal_estimate
+        # a cloud is lit through its point normals; a mesh's actors get VTK's own normals
+        self._normals = mesh.vertex_normal_estimate if self._points else None
         if self._points:
             self._elements = np.arange(mesh.n_vertices)[:, None]
             centres = mesh.vertices
@@ -111,10 +112,8 @@ class ViewRenderer:
             self._spacing = 0.0
         self._centres = cKDTree(centres) if len(self._elements) > self.LOCAL_ABOVE else None
         self._diameter = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) if mesh.n_vertices else 0.0
-        self._actors: dict[str, tuple] = {}        # level -> (actor, point spacing)
+        self._actors: dict[str, tuple] = {}        # level -> (actor, point spacing), made when first needed
         self._local_key = None
-        self._actors["full"] = self._add(np.arange(len(self._elements)), self._spacing)
-        self._shown = "full"
 
     # ------------------------------------------------------------------ levels of detail
     def _add(self, which, spacing: float):
@@ -133,8 +132,8 @@ class ViewRenderer:
             used, compact = np.unique(triangles, return_inverse=True)
             cells = np.hstack([np.full((len(triangles), 1), 3), compact.reshape(-1, 3)]).ravel()
             data = pv.PolyData(self._vertices[used], cells)
-            data.point_data["Normals"] = self._normals[used]
-            data.GetPointData().SetActiveNormals("Normals")
+            data = data.compute_normals(cell_normals=False, point_normals=True, split_vertices=False,
+                                        consistent_normals=False, auto_orient_normals=False)
             actor = self._plotter.add_mesh(data, color=self._color, smooth_shading=True, ambient=_AMBIENT,
                                            diffuse=0.85, specular=0.05)
         return actor, spacing
@@ -149,14 +148,18 @@ class ViewRenderer:
                 self._actors["proxy"] = (self._clustered_proxy(), 0.0)
         return "proxy"
 
-    def _clustered_proxy(self):
-        """A quadric-clustered copy of a big mesh (about PROXY_ABOVE / 2 triangles)."""
+    def _clustered_proxy(self, which=None, divisions: int | None = None):
+        """A quadric-clustered copy of a big mesh (or of triangles ``which``): by default about
+        PROXY_ABOVE / 2 triangles, else ``divisions`` cells along each axis."""
         from vtkmodules.vtkFiltersCore import vtkQuadricClustering
 
         pv = self._pv
-        cells = np.hstack([np.full((len(self._elements), 1), 3), self._elements]).ravel()
+        triangles = self._elements if which is None else self._elements[which]
+        cells = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
         full = pv.PolyData(self._vertices, cells)
-        divisions = int(np.clip(np.sqrt(self.PROXY_ABOVE / 2.0) * 1.2, 32, 512))
+        if divisions is None:
+            divisions = int(np.sqrt(self.PROXY_ABOVE / 2.0) * 1.2)
+        divisions = int(np.clip(divisions, 32, 512))
         cluster = vtkQuadricClustering()
         cluster.SetInputData(full)
         cluster.SetNumberOfXDivisions(divisions)
@@ -178,12 +181,18 @@ class ViewRenderer:
                     self._plotter.remove_actor(self._actors.pop("local")[0])
                 which = np.asarray(self._centres.query_ball_point(view.center, 0.8 * extent), dtype=np.int64)
                 if len(which) == 0:
-                    return "full"
-                self._actors["local"] = self._add(which, self._spacing)
+                    which = np.arange(len(self._elements))
+                if not self._points and len(which) > self.PROXY_ABOVE:
+                    # more triangles than pixels: cluster them at about one pixel
+                    self._actors["local"] = (self._clustered_proxy(which, int(1.6 * extent / view.pixel_size)), 0.0)
+                else:
+                    self._actors["local"] = self._add(which, self._spacing)
                 self._local_key = key
             return "local"
         if len(self._elements) > self.PROXY_ABOVE:
             return self._proxy()
+        if "full" not in self._actors:
+            self._actors["full"] = self._add(np.arange(len(self._elements)), self._spacing)
         return "full"
 
     # ------------------------------------------------------------------ rendering
