@@ -82,3 +82,11 @@ class CurveError(FaceappError):
 
 class EmotionSetError(FaceappError):
     """An emotion set (file or data) is unusable (malformed, unknown version or AU keys, bad curve)."""
+
+
+class ProjectError(FaceappError):
+    """A project file is unusable (corrupt, newer schema, missing results sidecar...)."""
+
+
+class ProjectTargetError(ProjectError):
+    """A project's target file is missing (the message names where it was looked for)."""

@@ -116,6 +116,18 @@ class LandmarkEditor:
     def can_redo(self) -> bool:
         return self._history.can_redo
 
+    def clear_history(self) -> None:
+        """Forget every undo/redo step (after loading a document)."""
+        self._history.clear()
+
+    @property
+    def undo_label(self) -> str:
+        return self._history.undo_label
+
+    @property
+    def redo_label(self) -> str:
+        return self._history.redo_label
+
     def undo(self) -> None:
         if self._history.can_undo:
             self._restore(self._history.undo(self.snapshot()))
