@@ -69,7 +69,11 @@ def _schedule(*steps) -> tuple[ScheduleStep, ...]:
 class RegistrationOptions:
     """Every parameter of a registration, with the defaults that measured best.
 
-    coarse_schedule / dense_schedule : stiffness schedules, stiff to detailed (SPEC section 1)
+    coarse_schedule / dense_schedule : stiffness schedules, stiff to detailed (SPEC section 1). The
+                         coarse one starts much stiffer than SPEC's (1000 and 300 before its 20):
+                         those first steps act as a smooth global warp toward landmarks and
+                         surface, which measured better at the rim on the ground-truth faces
+                         (mean p95 over six cases 3.1% -> 2.5% of face size)
     smoothness         : "bending" (default), "membrane" or "edge_length" (the paper's term)
     bending_factor     : the bending term's stiffness is this times the schedule's (its rows are
                          second differences, smaller than the first differences of the others)
@@ -81,16 +85,21 @@ class RegistrationOptions:
     refactor_fraction  : refactorise when more than this fraction of the match weights changed
     rigid_iterations   : scaled-ICP rounds on the surface (after the closed-form landmark fit)
     affine_iterations  : global affine rounds (0 skips the affine stage)
-    affine_regularization : pull of the affine fit toward the similarity (unitless)
+    affine_regularization : pull of the affine fit toward the similarity (unitless; 0.1 measured
+                         best between faces of normal proportions, which want little affine
+                         freedom, and stretched ones, which need it)
     max_stretch        : the affine map's stretches stay within [1/x, x] of the similarity's scale
     landmark_share     : rigid/affine stages: landmarks carry this times the surface pairs' weight
     dense              : fit the dense level after the coarse one (False: coarse only)
     curvature_filter   : also drop matches whose Gaussian curvature disagrees (the paper's
                          "most resembling point"; measured neutral or worse, off by default)
+    fold_repairs       : after a level, while triangles are flipped, drop the matches around them
+                         and rerun its last schedule step (at most this many times)
     workers            : threads for closest-point queries (-1: all cores)
     """
 
-    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((20, 20, 10), (5, 10, 10), (2, 5, 10), (1, 5, 15))
+    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 20, 10),
+                                                          (5, 10, 10), (2, 5, 10), (1, 5, 15))
     dense_schedule: tuple[ScheduleStep, ...] = _schedule((2, 5, 6), (1, 5, 10))
     smoothness: str = "bending"
     bending_factor: float = 3.0
@@ -103,11 +112,12 @@ class RegistrationOptions:
     refactor_fraction: float = 0.02
     rigid_iterations: int = 10
     affine_iterations: int = 3
-    affine_regularization: float = 0.05
+    affine_regularization: float = 0.1
     max_stretch: float = 2.0
     landmark_share: float = 1.0
     dense: bool = True
     curvature_filter: bool = False
+    fold_repairs: int = 2
     workers: int = 1
 
     def __post_init__(self):
@@ -277,16 +287,26 @@ class _LevelFit:
         g, pairs = edge_operator(self.triangles, n)
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
-        if options.smoothness == "bending":
-            lap = uniform_laplacian(self.triangles, n)
-            self.smooth = (lap.T @ lap).tocsr()
-        else:
-            self.smooth = (g.T @ g).tocsr()
+        # smoothness operator: rows of L (bending) or G (membrane, edge length); E_s = |op (x - rest)|^2
+        self.operator = uniform_laplacian(self.triangles, n) if options.smoothness == "bending" else g
+        self.smooth = (self.operator.T @ self.operator).tocsr()
         self.smooth_rest = self.smooth @ rest
         self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
         self.landmarks_gram = (self.landmarks.T @ self.landmarks).tocsr()
         self.identity = sp.identity(n, format="csr")
-        self.rest_curvature = None
+
+    def stiffened(self, vertices, factor: float) -> "_LevelFit":
+        """A copy whose smoothness rows touching ``vertices`` (n,) bool weigh ``factor`` times more."""
+        import copy
+
+        import scipy.sparse as sp
+
+        touches = (abs(self.operator) @ vertices.astype(np.float64)) > 0
+        weights = np.where(touches, factor, 1.0)
+        other = copy.copy(self)
+        other.smooth = (self.operator.T @ sp.diags(weights) @ self.operator).tocsr()
+        other.smooth_rest = other.smooth @ self.rest
+        return other
 
 
 def _face_size(landmarks: FloatArray) -> float:
@@ -332,15 +352,18 @@ def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[Surface
 
 def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
                schedule, stage: str, options: RegistrationOptions, face_size: float, clock: _Clock,
-               target_curvature=None):
-    """Generator over the schedule's iterations of one level; returns (vertices, iterations, residual)."""
+               target_curvature=None, first_iteration: int = 0, no_data=None):
+    """Generator over the schedule's iterations of one level; returns (vertices, iterations, residual).
+
+    no_data : (n,) bool  vertices whose matches are ignored (they follow the smoothness term)
+    """
     max_distance = options.max_distance * face_size
     tolerance = options.convergence * face_size
     landmark_rhs = fit.landmarks.T @ target_landmarks
     factor = None
     factor_key = None
     factor_weights = None
-    iteration = 0
+    iteration = first_iteration
     residual = 0.0
     for step in schedule:
         b = step.stiffness * (options.bending_factor if options.smoothness == "bending" else 1.0)
@@ -352,6 +375,8 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
             if options.curvature_filter and target_curvature is not None:
                 keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
+            if no_data is not None:
+                keep &= ~no_data
             w = options.data_weight * keep.astype(np.float64)
             plane = matches.face_normals
             offset = np.einsum("ij,ij->i", x - matches.points, plane)
@@ -384,6 +409,36 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             if move < tolerance:
                 break
     return x, iteration, residual
+
+
+def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedule, stage, options, face_size,
+                             clock, target_curvature=None):
+    """:func:`_fit_level`, then fold repair: while triangles are flipped (see
+    :func:`faceapp.core.metrics.flipped_triangle_mask`), ignore the matches of their vertices and
+    1-ring, make the smoothness there 10 times stiffer (100, 1000 on later rounds) and rerun the
+    schedule's last step, at most ``options.fold_repairs`` times."""
+    from faceapp.core.metrics import flipped_triangle_mask
+
+    x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
+                                                    face_size, clock, target_curvature)
+    no_data = np.zeros(fit.n, bool)
+    adjacency = None
+    repair_round = 0
+    for _ in range(options.fold_repairs):
+        flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
+        if not flipped.any() or not schedule:
+            break
+        if adjacency is None:
+            adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()          # vertex-vertex (and self) adjacency
+        bad = np.zeros(fit.n)
+        bad[np.unique(fit.triangles[flipped])] = 1.0
+        no_data |= (adjacency @ bad) > 0
+        repair_round += 1
+        x, iterations, residual = yield from _fit_level(fit.stiffened(no_data, 10.0 ** repair_round), x, index,
+                                                        target_landmarks, schedule[-1:], stage,
+                                                        options, face_size, clock, target_curvature,
+                                                        first_iteration=iterations, no_data=no_data)
+    return x, iterations, residual
 
 
 def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio: float = 4.0):
@@ -474,7 +529,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
     coarse_rest = affine.apply(coarse_neutral)
     coarse_fit = _LevelFit(coarse, coarse_rest, options)
-    x_coarse, iterations["coarse"], residual = yield from _fit_level(
+    x_coarse, iterations["coarse"], residual = yield from _fit_level_without_folds(
         coarse_fit, coarse_rest.copy(), index, landmarks, options.coarse_schedule, "coarse", options, face_size,
         clock, target_curvature)
     clock.pause()
@@ -485,7 +540,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
     if options.dense and options.dense_schedule:
         dense_fit = _LevelFit(dense, dense_rest, options)
-        x_dense, iterations["dense"], residual = yield from _fit_level(
+        x_dense, iterations["dense"], residual = yield from _fit_level_without_folds(
             dense_fit, x_dense, index, landmarks, options.dense_schedule, "dense", options, face_size, clock,
             target_curvature)
     clock.pause()

@@ -15,8 +15,10 @@ Bad input never gives a silent garbage fit:
   (naming them), a target far smaller than its landmarks span, an empty target;
 - a warning in the report for milder problems (a few landmarks somewhat off the surface,
   landmarks that fit the template's layout badly, low coverage);
-- ``"status": "failed"`` when the fit error is far beyond a normal fit's (not a face, wrong
-  landmarks), with the reason in ``"failure"``.
+- ``"status": "failed"`` when the fit error is far beyond a normal fit's, when little of the
+  template found the surface, or when the template had to deform far beyond any face to fit
+  (a smooth non-face such as a sphere can be fitted closely: its fit error alone says nothing),
+  with the reason in ``"failure"``.
 """
 
 from __future__ import annotations
@@ -57,6 +59,13 @@ FAILED_MEAN = 0.01
 FAILED_P95 = 0.04
 #: fewer template vertices than this fraction matched on the target: "failed"
 FAILED_COVERAGE = 0.3
+#: non-affine deformation (p95 of |conformed - affinely placed template|, fraction of face size)
+#: past which a warning / "failed" is reported. Measured: 2.4-3.3% on ground-truth faces
+#: (including strongly different and stretched ones), 15% onto a plane, 46% onto a sphere with
+#: face landmarks; stylised faces (cartoon heads) sit in between, hence the wide margin. Past the
+#: warning level together with a bad landmark layout (:data:`LAYOUT_WARNING`) it is "failed" too.
+DEFORMATION_WARNING = 0.10
+FAILED_DEFORMATION = 0.30
 
 
 @dataclass(frozen=True, eq=False)
@@ -216,12 +225,18 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         if back_covered.any():
             reverse = metrics.error_summary(back[back_covered], size)
     flipped = metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles)
+    rest = result.affine.apply(np.asarray(template.dense.neutral, dtype=np.float64))
+    moved = np.linalg.norm(result.dense - rest, axis=1) / size
+    deformation = {"median": float(np.median(moved)), "p95": float(np.percentile(moved, 95))}
     metrics_seconds = time.perf_counter() - t0
     if result.flipped_normals:
         warnings.append("the target's normals point inward; they were reversed for matching")
     if coverage < 0.8:
         warnings.append(f"only {100 * coverage:.0f}% of the template lies over the target's surface "
                         "(the rest hangs over its boundary)")
+    if DEFORMATION_WARNING < deformation["p95"] <= FAILED_DEFORMATION:
+        warnings.append(f"the template had to deform a lot beyond an affine map (p95 {100 * deformation['p95']:.0f}% "
+                        "of face size): a strongly stylised face, or landmarks placed wrongly?")
     failure = None
     if coverage < FAILED_COVERAGE:
         failure = f"only {100 * coverage:.0f}% of the template found the target's surface"
@@ -229,6 +244,10 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         failure = (f"fit error far beyond normal (mean {100 * fit['mean']:.2f}%, p95 {100 * fit['p95']:.2f}% "
                    f"of face size; normal fits stay below {100 * FAILED_MEAN:.0f}% / {100 * FAILED_P95:.0f}%): "
                    "not a face, or landmarks placed wrongly")
+    elif deformation["p95"] > FAILED_DEFORMATION or (deformation["p95"] > DEFORMATION_WARNING and layout):
+        failure = (f"the template had to deform far beyond any face (p95 {100 * deformation['p95']:.0f}% of face "
+                   f"size away from its affine placement; faces measure a few %): not a face, or landmarks "
+                   "placed wrongly")
     residuals = result.landmark_residuals
     worst = int(np.argmax(residuals))
     timings = {"load": float(load_seconds), "index": index_seconds,
@@ -250,6 +269,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "fit_error": fit,
             "fit_error_target_to_template": reverse,
             "coverage": coverage,
+            "deformation": deformation,
             "landmark_residuals": {"mean": float(residuals.mean()), "max": float(residuals.max()),
                                    "worst": names[worst]},
             "flipped_triangles": flipped,
