@@ -62,30 +62,47 @@ def test_gui_without_a_display_fails_with_a_reason():
     assert len(lines) == 1 and "no display" in lines[0] and "--headless" in lines[0]
 
 
-def test_headless_demo_writes_its_report(tmp_path):
+@pytest.mark.slow
+def test_headless_demo_runs_the_whole_job(tmp_path):
+    """`faceapp demo --headless` (with a display present: the flag alone keeps the GUI shut)."""
+    from tests.tools.gltf_validator import assert_valid_gltf
+
     out = tmp_path / "demo out"
-    result = faceapp("demo", "--headless", "--out", str(out))
+    result = faceapp("demo", "--headless", "--out", str(out), timeout=600)
     assert result.returncode == 0, result.stderr
     report_path = out / "report.json"
     assert result.stdout.strip() == str(report_path)
     report = json.loads(report_path.read_text())
     assert report["format"] == "faceapp-demo-report" and report["version"] == 1
-    assert [stage["name"] for stage in report["stages"]][:2] == ["template", "target"]
+    assert [stage["name"] for stage in report["stages"]][:6] == \
+        ["template", "target", "landmarks", "register", "transfer", "export"]
     assert report["template"]["landmarks"] == 44
-    assert report["template"]["coarse_vertices"] < report["template"]["dense_vertices"]
     target = report["target"]
     assert (target["file"], target["kind"], target["vertices"], target["faces"]) == \
         ("demosthenes.obj", "triangles", 8394, 16719)
     assert target["parts"] == 1 and target["holes"] == 1  # the open base of the bust
-    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    assert report["landmarks"]["count"] == 44
+    assert report["registration"]["status"] == "ok", report["registration"]
+    assert report["registration"]["fit_error"]["p95"] < 0.05  # fraction of the face size
+    assert report["transfer"]["shape_count"] >= 55 + 29
+    for name, relative in report["outputs"].items():
+        for path in [relative] if isinstance(relative, str) else relative:
+            assert (out / path).exists(), f"{name}: {path} is missing"
+    assert (out / "shapes" / "jawOpen.ply").is_file() and (out / "shapes" / "AU12.ply").is_file()
+    assert_valid_gltf(out / report["outputs"]["glb"][0])
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
 
 
 def test_demo_without_a_display_runs_headless(tmp_path):
+    """No display and no --headless: the demo says it runs headless (an --out that is a file
+    stops it right there, before any stage)."""
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM")}
-    result = faceapp("demo", "--out", str(tmp_path), env=env)
-    assert result.returncode == 0, result.stderr
-    assert "headless" in result.stderr
-    assert (tmp_path / "report.json").is_file()
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    result = faceapp("demo", "--out", str(not_a_folder), env=env)
+    assert "running the demo headless" in result.stderr
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("faceapp: error:")
 
 
 def test_demo_on_a_bad_target_fails_and_writes_no_report(tmp_path, make_file):
