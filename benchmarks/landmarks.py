@@ -94,6 +94,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-targets", action="store_true", help="skip the shared targets")
     parser.add_argument("--no-cases", action="store_true", help="skip the ground-truth cases")
     parser.add_argument("--per-landmark", action="store_true", help="print the worst landmarks of each case")
+    parser.add_argument("--fit", action="store_true",
+                        help="also register the template with the proposed and with the true landmarks and "
+                             "compare the correspondence error (ICT cases; slower)")
     args = parser.parse_args(argv)
 
     from faceapp.io.detector import load_face_landmarker
@@ -111,6 +114,7 @@ def main(argv=None) -> int:
               f"{'conf':>6s} {'time':>6s} {'views':>5s}")
     print(header + "\n" + f"{'':28s} {'':9s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'ged':>5s} {'median':>6s} {'s':>6s}")
     worst_lines = []
+    fit_lines = []
     summary: dict[str, list] = {"human": [], "stylised": []}
     times = []
 
@@ -131,6 +135,8 @@ def main(argv=None) -> int:
             worst = np.argsort(-errors)[:3]
             worst_lines.append(f"{case.name}: " + ", ".join(
                 f"{names[i]} {100 * errors[i]:.1f}% (conf {proposal.confidence[i]:.2f})" for i in worst))
+            if args.fit:
+                fit_lines.append(_fit_comparison(case, template, proposal.positions))
 
     if not args.no_targets:
         for folder, (file_name, kind) in TARGETS.items():
@@ -169,7 +175,28 @@ def main(argv=None) -> int:
     if args.per_landmark:
         print("\nworst landmarks:")
         print("\n".join(worst_lines))
+    if fit_lines:
+        print("\nregistration with proposed vs true landmarks: correspondence error (dense template vertex "
+              "to its true position), mean / p95, % of face size; goal: auto within 10% of true")
+        print("\n".join(fit_lines))
     return 0
+
+
+def _fit_comparison(case, template, proposed) -> str:
+    """One line: the registration's correspondence error with the proposed and the true landmarks."""
+    from faceapp.core import metrics
+    from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.core.nonrigid import register
+
+    index = SurfaceIndex.from_mesh(case.mesh)
+    out = {}
+    for label, landmarks in (("auto", proposed), ("true", case.true_landmarks)):
+        result = register(index, landmarks, template)
+        out[label] = metrics.error_summary(metrics.correspondence_errors(result.dense, case.true_positions["dense"]),
+                                           case.face_size)
+    ratio = out["auto"]["mean"] / out["true"]["mean"]
+    return (f"{case.name:28s} auto {100 * out['auto']['mean']:.2f} / {100 * out['auto']['p95']:.2f}   "
+            f"true {100 * out['true']['mean']:.2f} / {100 * out['true']['p95']:.2f}   auto/true mean {ratio:.2f}")
 
 
 if __name__ == "__main__":

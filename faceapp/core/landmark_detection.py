@@ -341,7 +341,8 @@ class DetectionResult:
                  and its jittered neighbours (the kept view's own points without them)
     normals    : (p, 3) float  unit target normals at ``positions``
     spread     : (p,) float    median distance of the views' points to the consensus, as a
-                 fraction of the face size (0 with a single view)
+                 fraction of the face size (0 without turned views; NaN when no turned view
+                 confirmed the face)
     confidence : (p,) float in [0, 1] per detector point
     views      : number of views rendered
     refined    : whether the refined (face-normal) view was kept
@@ -445,7 +446,12 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
                                                       angle_degrees=jitter_degrees, turns=jitter_views)
     views += used
     if used:
-        log.append(f"consensus of {used + 1} views: median spread {100 * float(np.median(spread)):.2f}% of face size")
+        agreeing = int(np.count_nonzero(np.isfinite(spread)))
+        if agreeing:
+            log.append(f"consensus of {used + 1} views: median spread {100 * float(np.nanmedian(spread)):.2f}% "
+                       f"of face size ({agreeing} points seen in two or more)")
+        else:
+            log.append(f"consensus: none of the {used} turned views confirmed the face")
     confidence = point_confidence(chosen, spread if used else None, normals=normals)
     return DetectionResult(estimate=chosen, positions=positions, normals=normals, spread=spread,
                            confidence=confidence, views=views, refined=first is not None, log=tuple(log))
@@ -485,8 +491,14 @@ def view_consensus(observer: Observer, estimate: ViewEstimate, surface, canonica
                 visible.append(other.visible)
     stack = np.stack(points)
     if len(points) == 1:
-        return estimate.positions, estimate.normals, np.zeros(len(estimate.positions)), used
-    masked = np.where(np.stack(visible)[..., None], stack, np.nan)
+        # no turned view confirmed the face: the agreement is unknown (NaN), not perfect
+        spread = np.full(len(estimate.positions), np.nan if used else 0.0)
+        return estimate.positions, estimate.normals, spread, used
+    # the kept view always counts; a turned view where the point's pixel shows something
+    # else does not, unless no turned view sees it (then all views count)
+    seen = np.stack(visible)
+    seen[:, seen[1:].sum(axis=0) == 0] = True
+    masked = np.where(seen[..., None], stack, np.nan)
     merged = np.nanmedian(masked, axis=0)
     matches = surface.closest(merged)
     spread = np.nanmedian(np.linalg.norm(masked - merged, axis=2), axis=0) / estimate.face_size
@@ -525,9 +537,9 @@ def refine_estimate(observer: Observer, estimate: ViewEstimate, surface, canonic
     jump = float(np.median(np.linalg.norm(second.positions - estimate.positions, axis=1))) / estimate.face_size
     line = (f"  refine: turned {turn:.1f} deg, score {second.observation.score:.3f} "
             f"frontality {second.frontality:.3f}, median move {100 * jump:.1f}% of face size")
-    # a large move is a jump to another face-like region unless the refined view is clearly
-    # better: then it corrects a poor first estimate (a face seen three-quarters)
-    if second.quality >= 0.8 * estimate.quality and (jump <= max_jump or second.quality >= 1.25 * estimate.quality):
+    # a large move is a jump to another face-like region, even when the refined view scores
+    # better (measured: a 34% jump to a face "seen" in the side of a rotated head, score 0.77)
+    if second.quality >= 0.8 * estimate.quality and jump <= max_jump:
         return second, estimate, 1, [line]
     return estimate, None, 1, [line, "  refine: rejected (worse detection or large jump)"]
 
@@ -542,7 +554,7 @@ def point_confidence(estimate: ViewEstimate, spread=None, *, normals=None, sprea
     - visibility: 0.7 when the point's pixel shows another surface or the background;
     - facing: ``|n . view| / 0.3`` clipped to [0.6, 1] (points on surfaces seen edge-on);
     - agreement between views: ``exp(-(spread / spread_scale)^2)`` when ``spread`` is given
-      (1% of the face size -> 0.92, 3% -> 0.48);
+      (1% of the face size -> 0.92, 3% -> 0.48; a point no second view confirmed (NaN) 0.37);
     - likeness to a human face: ``exp(-(max(r - 0.02, 0) / residual_scale)^2)`` with ``r`` the
       distance to the posed canonical face (human faces measure 1.5-3%, stylised ones 5-25%).
     Fractions are of the face size. ``normals`` (p, 3) override the estimate's own normals.
@@ -555,7 +567,10 @@ def point_confidence(estimate: ViewEstimate, spread=None, *, normals=None, sprea
     likeness = np.exp(-(np.clip(estimate.model_residual - 0.02, 0.0, None) / residual_scale) ** 2)
     confidence = face * visibility * facing * likeness
     if spread is not None:
-        confidence = confidence * np.exp(-(np.asarray(spread, dtype=np.float64) / spread_scale) ** 2)
+        spread = np.asarray(spread, dtype=np.float64)
+        # NaN: seen in fewer than two views of the consensus (unconfirmed): as for a 3.5% spread
+        agreement = np.where(np.isfinite(spread), np.exp(-(np.nan_to_num(spread) / spread_scale) ** 2), np.exp(-1.0))
+        confidence = confidence * agreement
     return np.clip(confidence, 0.0, 1.0)
 
 
