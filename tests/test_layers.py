@@ -55,6 +55,7 @@ FORBIDDEN_PACKAGES = {
 PYVISTA_IN_IO = {
     "faceapp.io.vtk",            # reading and writing .vtk/.vtp files
     "faceapp.io.render_views",   # off-screen renderings for the landmark detector
+    "faceapp.io.render_maps",    # off-screen deviation colour-map pictures
     "faceapp.io.export_video",   # off-screen frames encoded to video
 }
 PYVISTA_IN_TOOLS = {
