@@ -265,19 +265,26 @@ class Project:
             self.changed.emit("selection")
 
     # ------------------------------------------------------------------ files
-    def to_data(self, extras: dict | None = None):
-        """The project as :class:`faceapp.io.project.ProjectData` (what the file holds)."""
+    def landmark_set(self):
+        """The placed landmarks as a :class:`faceapp.core.landmarks.LandmarkSet` (what landmark
+        files and the registration take); proposed ones keep their confidence, source "detector"."""
         from faceapp.core.landmarks import LandmarkSet
-        from faceapp.io.project import ProjectData
 
         editor = self.landmarks
         placed = editor.placed()
         confidence = [editor.confidence(n) for n in placed]
         has_confidence = any(c is not None for c in confidence)
-        landmarks = LandmarkSet(names=tuple(placed), positions=np.array([editor.position(n) for n in placed]).reshape(-1, 3),
-                                confidence=[1.0 if c is None else c for c in confidence] if has_confidence else None,
-                                sources=tuple("user" if c is None else "detector" for c in confidence)
-                                if has_confidence else None)
+        return LandmarkSet(names=tuple(placed), positions=np.array([editor.position(n) for n in placed]).reshape(-1, 3),
+                           confidence=[1.0 if c is None else c for c in confidence] if has_confidence else None,
+                           sources=tuple("user" if c is None else "detector" for c in confidence)
+                           if has_confidence else None)
+
+    def to_data(self, extras: dict | None = None):
+        """The project as :class:`faceapp.io.project.ProjectData` (what the file holds)."""
+        from faceapp.io.project import ProjectData
+
+        editor = self.landmarks
+        landmarks = self.landmark_set()
         info = {}
         if self.results is not None:
             info = {"face_size": self.results.face_size, "report": self.results.report}

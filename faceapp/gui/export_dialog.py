@@ -1,0 +1,222 @@
+"""The Export dialog: glb, frames, video, curves and shapes into a folder, with progress and cancel.
+
+It runs :func:`export_job` in a worker thread: the same calls ``faceapp run --export ...``
+makes (:func:`faceapp.pipeline.export.export_animation` for glb/frames/video/curves,
+:func:`faceapp.pipeline.transfer.write_shapes` for shapes), with the project's clips, so the
+files are what the CLI writes for the same settings. Nothing partial is left on failure or
+cancel (the pipeline stages everything); a failure shows an error dialog and the window stays.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import faceapp.gui  # noqa: F401
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import (QCheckBox, QDialog, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
+                               QLineEdit, QListWidget, QListWidgetItem, QMessageBox, QProgressBar, QPushButton,
+                               QVBoxLayout)
+
+from faceapp.gui.workers import ProgressRelay, error_text, start_worker
+
+FORMATS = (("glb", "glTF binary (.glb): morph targets and one animation per clip"),
+           ("frames", "Frames: every frame as OBJ and PLY"),
+           ("video", "Video: an MP4 per clip"),
+           ("curves", "Curves: the AU curves as CSV and JSON"),
+           ("shapes", "Shapes: every shape and AU at full weight (PLY)"))
+
+
+def export_job(target_mesh, transfer, clips, out_dir, formats, progress=None, cancel=None, name: str = "face"):
+    """What the dialog runs in its worker: {format: [written paths]} (as ``faceapp run`` exports).
+
+    target_mesh : the target (its own topology); transfer : the TargetTransfer of the fit
+    clips       : {name: Clip}; formats : subset of glb, frames, video, curves, shapes
+    """
+    from faceapp.io.export_support import check_cancelled
+    from faceapp.pipeline.export import export_animation
+    from faceapp.pipeline.transfer import write_shapes
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = {}
+    animation = [f for f in formats if f != "shapes"]
+    if "shapes" in formats:
+        check_cancelled(cancel)
+        if progress is not None:
+            progress(0.0, "writing the shapes")
+        written["shapes"] = list(write_shapes(out, target_mesh, transfer, cancel=cancel))
+    if animation:
+        result = export_animation(target_mesh, transfer.names, transfer.target_deltas, clips, out, formats=animation,
+                                  progress=progress, cancel=cancel, name=name)
+        written.update(result.files)
+    return written
+
+
+class ExportDialog(QDialog):
+    """Formats, clips and folder; Export runs in the background (see the module docstring)."""
+
+    def __init__(self, window):
+        super().__init__(window)
+        self.window = window
+        self.setWindowTitle("Export animation")
+        self.setObjectName("export-dialog")
+        self.worker = None
+        self.result = None
+        self.error = None
+        self._cancel = threading.Event()
+        self.relay = ProgressRelay(self)
+        self.relay.progressed.connect(self._on_progress)
+        layout = QVBoxLayout(self)
+        box = QGroupBox("What to write")
+        box_layout = QVBoxLayout(box)
+        self.format_checks = {}
+        for key, label in FORMATS:
+            check = QCheckBox(label)
+            check.setObjectName(f"export-{key}")
+            check.setChecked(key in ("glb", "curves"))
+            self.format_checks[key] = check
+            box_layout.addWidget(check)
+        layout.addWidget(box)
+        self.clip_list = QListWidget()
+        self.clip_list.setObjectName("export-clips")
+        self.clip_list.setMaximumHeight(130)
+        for clip_name in window.project.clips:
+            item = QListWidgetItem(clip_name)
+            item.setFlags(item.flags() | Qt.ItemFlag.ItemIsUserCheckable)
+            item.setCheckState(Qt.CheckState.Checked)
+            self.clip_list.addItem(item)
+        form = QFormLayout()
+        form.addRow("Clips", self.clip_list)
+        folder_row = QHBoxLayout()
+        self.folder_edit = QLineEdit()
+        self.folder_edit.setObjectName("export-folder")
+        self.folder_edit.setPlaceholderText("folder to write into")
+        default = window.default_export_folder()
+        if default is not None:
+            self.folder_edit.setText(str(default))
+        browse = QPushButton("Browse...")
+        browse.clicked.connect(self.browse)
+        folder_row.addWidget(self.folder_edit, 1)
+        folder_row.addWidget(browse)
+        form.addRow("Folder", folder_row)
+        self.name_edit = QLineEdit("face")
+        self.name_edit.setToolTip("The glb file's name (and its scene's)")
+        form.addRow("Name", self.name_edit)
+        layout.addLayout(form)
+        self.progress = QProgressBar()
+        self.progress.setRange(0, 1000)
+        self.progress.setValue(0)
+        layout.addWidget(self.progress)
+        self.message = QLabel("")
+        self.message.setObjectName("export-message")
+        self.message.setWordWrap(True)
+        layout.addWidget(self.message)
+        buttons = QHBoxLayout()
+        buttons.addStretch(1)
+        self.export_button = QPushButton("Export")
+        self.export_button.setObjectName("export-run")
+        self.export_button.setDefault(True)
+        self.export_button.clicked.connect(self.start)
+        self.cancel_button = QPushButton("Close")
+        self.cancel_button.setObjectName("export-cancel")
+        self.cancel_button.clicked.connect(self.cancel_or_close)
+        buttons.addWidget(self.export_button)
+        buttons.addWidget(self.cancel_button)
+        layout.addLayout(buttons)
+        self.resize(520, 520)
+
+    # ------------------------------------------------------------------ choices
+    def formats(self) -> list[str]:
+        return [key for key, check in self.format_checks.items() if check.isChecked()]
+
+    def set_formats(self, formats) -> None:
+        for key, check in self.format_checks.items():
+            check.setChecked(key in formats)
+
+    def clips(self) -> dict:
+        chosen = [self.clip_list.item(i).text() for i in range(self.clip_list.count())
+                  if self.clip_list.item(i).checkState() == Qt.CheckState.Checked]
+        return {name: self.window.project.clips[name] for name in chosen}
+
+    def browse(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Export into", self.folder_edit.text() or str(Path.home()))
+        if folder:
+            self.folder_edit.setText(folder)
+
+    # ------------------------------------------------------------------ running
+    @property
+    def running(self) -> bool:
+        return self.worker is not None
+
+    def start(self) -> bool:
+        """Start the export in the background; False (with the reason shown) when it cannot start."""
+        window = self.window
+        formats, clips = self.formats(), self.clips()
+        folder = self.folder_edit.text().strip()
+        problem = None
+        if window.transfer is None:
+            problem = "Nothing to export yet: run the fit (the expressions are transferred after it)."
+        elif not formats:
+            problem = "Choose at least one thing to write."
+        elif not folder:
+            problem = "Choose a folder to write into."
+        elif not clips and any(f != "shapes" for f in formats):
+            problem = "Choose at least one clip."
+        if problem is not None:
+            self.message.setText(problem)
+            return False
+        self._cancel.clear()
+        self.result = self.error = None
+        self.progress.setValue(0)
+        self.message.setText("Exporting...")
+        self.export_button.setEnabled(False)
+        self.cancel_button.setText("Cancel")
+        self.worker = start_worker(export_job, window.target.mesh, window.transfer, clips, folder, formats,
+                                   progress=self.relay.report, cancel=self._cancel.is_set,
+                                   name=self.name_edit.text().strip() or "face",
+                                   on_return=self._on_done, on_error=self._on_error, on_finish=self._on_finish)
+        window.set_busy("export", "Exporting")
+        return True
+
+    def cancel_or_close(self) -> None:
+        if self.running:
+            self._cancel.set()
+            self.message.setText("Cancelling...")
+        else:
+            self.reject()
+
+    def _on_progress(self, fraction: float, message: str) -> None:
+        self.progress.setValue(int(round(1000 * fraction)))
+        if message:
+            self.message.setText(message)
+
+    def _on_done(self, written) -> None:
+        self.result = written
+        count = sum(len(paths) for paths in written.values())
+        self.progress.setValue(1000)
+        self.message.setText(f"Wrote {count} files into {self.folder_edit.text()}")
+        self.window.statusBar().showMessage(f"Exported {', '.join(written)} ({count} files)", 8000)
+
+    def _on_error(self, error) -> None:
+        from faceapp.errors import ExportCancelled
+
+        self.error = error
+        if isinstance(error, ExportCancelled):
+            self.message.setText("Cancelled: nothing was written.")
+            self.progress.setValue(0)
+            return
+        self.message.setText("The export failed: nothing was written.")
+        QMessageBox.critical(self, "Export failed", error_text(error))
+
+    def _on_finish(self) -> None:
+        self.worker = None
+        self.export_button.setEnabled(True)
+        self.cancel_button.setText("Close")
+        self.window.set_busy("export", None)
+
+    def reject(self) -> None:
+        if self.running:
+            self._cancel.set()
+            return
+        super().reject()

@@ -1,0 +1,69 @@
+"""Background work for the window: superqt workers kept alive until their thread ends.
+
+Every long job (describing a target, proposing landmarks, a registration, the expression
+transfer, an export) runs in a worker thread through :func:`start_worker`; its results arrive
+on the GUI thread through Qt signals, and only the GUI thread touches widgets and VTK. A
+generator function gives a :class:`superqt.utils.GeneratorWorker`: each ``yield`` reaches
+``on_yield`` on the GUI thread and ``worker.quit()`` stops it at the next ``yield`` (how a
+registration is cancelled).
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Callable
+
+import faceapp.gui  # noqa: F401  (QT_API=pyside6 before superqt/qtpy)
+from PySide6.QtCore import QObject, Signal
+from superqt.utils import create_worker
+
+# Workers still running, kept referenced here so a worker outlives a closed window (its results
+# are then dropped) instead of being deleted while its thread runs.
+RUNNING_WORKERS: set = set()
+
+
+def start_worker(function: Callable, *args, on_return=None, on_error=None, on_yield=None, on_finish=None,
+                 on_abort=None, **kwargs):
+    """Run ``function(*args, **kwargs)`` in a worker thread; returns the started worker.
+
+    on_return(value) / on_error(exception) / on_yield(value) / on_abort() / on_finish() are
+    called on the GUI thread. A generator function yields to ``on_yield`` and can be stopped
+    with ``worker.quit()`` (then ``on_abort``, not ``on_return``, is called).
+    """
+    worker = create_worker(function, *args, _start_thread=False, **kwargs)
+    if on_return is not None:
+        worker.returned.connect(on_return)
+    if on_error is not None:
+        worker.errored.connect(on_error)
+    if on_yield is not None and inspect.isgeneratorfunction(function):
+        worker.yielded.connect(on_yield)
+    if on_abort is not None and hasattr(worker, "aborted"):
+        worker.aborted.connect(on_abort)
+    if on_finish is not None:
+        worker.finished.connect(on_finish)
+    worker.finished.connect(lambda: RUNNING_WORKERS.discard(worker))
+    RUNNING_WORKERS.add(worker)
+    worker.start()
+    return worker
+
+
+class ProgressRelay(QObject):
+    """Carries ``progress(fraction, message)`` calls from a worker thread to the GUI thread.
+
+    Pass :meth:`report` as the pipeline's progress callback; connect :attr:`progressed`.
+    """
+
+    progressed = Signal(float, str)
+
+    def report(self, fraction: float, message: str = "") -> None:
+        self.progressed.emit(float(fraction), str(message))
+
+
+def error_text(error: BaseException) -> str:
+    """A one-line message for any error: a FaceappError's own reason, else the type and message."""
+    from faceapp.errors import FaceappError
+
+    text = " ".join(str(error).split())
+    if isinstance(error, FaceappError):
+        return text
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
