@@ -8,8 +8,8 @@ shape is then one sparse product ``W @ D``. :class:`MovementMap` holds ``W`` and
 made from, in the target's own vertex order.
 
 Never across an opening. Near the mouth and each eye, the template triangles are labelled by
-which lip or lid they belong to (geodesic distance on the template to the loop's upper and
-lower side). A target vertex that lands in that zone is given a side from its own geometry:
+which lip or lid they belong to (the nearer side of the loop, geodesically on the template's own
+neutral; where that is unclear, e.g. beyond the corners, the side of the lip or lid line). A target vertex that lands in that zone is given a side from its own geometry:
 which lip or lid region of the conformed template is nearer, and which one faces the way its
 own normal does (where lips touch, the underside of the upper lip faces the top of the lower
 one), so a vertex of the target's upper lip lands on the template's upper lip even where the
@@ -368,13 +368,16 @@ def _opening_width(vertices, opening_sides, opening) -> float:
     return float(np.linalg.norm(vertices[upper[0]] - vertices[upper[-1]]))
 
 
-def opening_regions(vertices, triangles, opening_sides: dict, zone: float) -> dict:
+def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio: float = SIDE_RATIO) -> dict:
     """Template triangles of each lip and lid: {"mouth_upper": (k,) int, ...}.
 
-    A vertex belongs to a side when it is clearly (:data:`SIDE_RATIO` times) geodesically nearer
-    to that side of the loop than to the other, within ``zone`` times the opening's width; a
-    triangle when two of its corners do. Beyond the corners both sides are about equally near:
-    that skin belongs to neither lip or lid.
+    A vertex belongs to a side when it is clearly (``ratio`` times) geodesically nearer to that
+    side of the loop than to the other, within ``zone`` times the opening's width; a triangle
+    when two of its corners do. Beyond the corners (and on the outer lips, far from a loop that
+    lies deep in the mouth) both sides can be about equally near: with the default
+    :data:`SIDE_RATIO` that skin belongs to neither lip or lid; ``ratio=1`` splits the whole
+    neighbourhood into an upper and a lower half, where it is unclear by the plane through the
+    corners that holds the face's forward direction (the lip or lid line continued).
     vertices      : (n, 3) float the conformed template
     triangles     : (t, 3) int
     opening_sides : {"<opening>_upper": (k,) int, "<opening>_lower": (k,) int} loop vertices,
@@ -382,8 +385,11 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float) -> di
     """
     from scipy.sparse.csgraph import dijkstra
 
+    from faceapp.core.geometry import vertex_normals
+
     f = np.asarray(triangles)
     graph = _edge_graph(vertices, f)
+    normals = vertex_normals(vertices, f)
     out = {}
     for opening in sorted({name.rsplit("_", 1)[0] for name in opening_sides}):
         upper = np.asarray(opening_sides.get(f"{opening}_upper", []), dtype=np.int64)
@@ -395,8 +401,23 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float) -> di
         up = dijkstra(graph, directed=False, indices=np.setdiff1d(upper, corners), min_only=True)
         low = dijkstra(graph, directed=False, indices=np.setdiff1d(lower, corners), min_only=True)
         radius = zone * width
-        for side, mine, other in (("upper", up, low), ("lower", low, up)):
-            member = (SIDE_RATIO * mine < other) & (mine <= radius)
+        start, end = vertices[upper[0]], vertices[upper[-1]]
+        axis = (end - start) / max(width, 1e-300)
+        rise = vertices[upper].mean(axis=0) - vertices[lower].mean(axis=0)
+        loop_normals = normals[np.union1d(upper, lower)].sum(axis=0)
+        forward = loop_normals - (loop_normals @ axis) * axis
+        across = np.cross(forward, axis)
+        across *= np.sign(across @ rise) / max(float(np.linalg.norm(across)), 1e-300)
+        above = (vertices - 0.5 * (start + end)) @ across > 0
+        near = np.minimum(up, low) <= radius
+        clear_up = (SIDE_RATIO * up < low) & (up <= radius)
+        clear_low = (SIDE_RATIO * low < up) & (low <= radius)
+        for side, mine, other, clear, geometric in (("upper", up, low, clear_up, above),
+                                                     ("lower", low, up, clear_low, ~above)):
+            if ratio <= 1.0:
+                member = clear | (near & ~clear_up & ~clear_low & geometric)
+            else:
+                member = (ratio * mine < other) & (mine <= radius)
             out[f"{opening}_{side}"] = np.flatnonzero(member[f].sum(axis=1) >= 2)
     return out
 
@@ -406,8 +427,9 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float) -> di
 
 
 def movement_map(target_vertices, conformed, triangles, *, target_normals=None, target_components=None,
-                 target_edges=None, opening_sides: dict | None = None, face_size: float | None = None,
-                 options: MappingOptions | None = None, unsigned_normals: bool = False) -> MovementMap:
+                 target_edges=None, opening_sides: dict | None = None, template_neutral=None,
+                 face_size: float | None = None, options: MappingOptions | None = None,
+                 unsigned_normals: bool = False) -> MovementMap:
     """The sparse movement map from the conformed template to every target vertex.
 
     target_vertices   : (N, 3) float the user's target, in its own order and units
@@ -419,6 +441,9 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     target_edges      : (e, 2) int the target's edges (its own connectivity), or None: nearest
                         neighbours stand in (point clouds)
     opening_sides     : the template's ``opening_sides`` (lip/lid loop vertices), or None
+    template_neutral  : (n, 3) float the template's own (source) neutral: which lip or lid each
+                        template triangle belongs to is measured on it (a registration may crumple
+                        the inner lips of the conformed template); default ``conformed``
     face_size         : the length the options refer to (the landmark bounding-box diagonal);
                         default: the conformed template's landmark-free bounding-box diagonal
     unsigned_normals  : ignore the sign of ``target_normals`` (point clouds)
@@ -498,7 +523,11 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     # lips and lids: each target vertex near an opening lands on its own side
     sides = {}
     if opening_sides:
-        regions = opening_regions(q, f, opening_sides, options.opening_zone)
+        # each opening's neighbourhood split into an upper and a lower half, on the template itself
+        shape = q if template_neutral is None else as_finite_points(template_neutral, "template_neutral")
+        if shape.shape != q.shape:
+            raise ValueError("template_neutral must have the shape of conformed")
+        regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0)
         sides = _assign_sides(p, normals, tri, q, f, surface.border_edges, opening_sides, regions, options,
                               face_size, target_edges)
         centroids = q[f].mean(axis=1)
@@ -548,8 +577,9 @@ def _still_parts(components: IntArray, on_face: BoolArray, follow_fraction: floa
 
 def _assign_sides(p, normals, landed_on, q, f, border, opening_sides, regions, options, face_size,
                   target_edges=None) -> dict:
-    """{"<opening>_<side>": target vertex ids}: the side of every target vertex that landed on a
-    lip or lid region (``landed_on`` (N,) template triangle, -1 none).
+    """{"<opening>_<side>": target vertex ids}: the side of every target vertex that landed near
+    an opening (``landed_on`` (N,) template triangle, -1 none; ``regions``: the two halves of
+    each opening's neighbourhood).
 
     Each vertex's evidence (which region is nearer and faces its way) is then smoothed over the
     target's own connectivity within the zone: a lip is one connected surface, so its clear

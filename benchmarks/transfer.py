@@ -1,0 +1,212 @@
+"""Benchmark of expression transfer and movement mapping on ground-truth ICT faces.
+
+Ground truth (``benchmarks/ground_truth.py``): new faces made from the ICT identity modes,
+re-meshed, sampled as noisy point clouds, moved to other units and orientations, stretched and
+sheared. The ICT expressions add to any identity, so the true deviation of every shape on a
+case is the source deviation carried by the case's linear map (``A delta``: a stretched face's
+expressions are the same stretch of the source's).
+
+For every method and case, over the 55 source shapes:
+
+- ``rel``   mean over shapes of mean |error| / mean |true displacement| (a face left unmoved
+            scores 1.0), on the conformed template (``tpl``) and on the target's face vertices
+            after the movement mapping (``map``);
+- ``p95``/``p99`` of |error| divided by the shape's largest true displacement (mapped);
+- ``blink`` the lid gap left by eyeBlink_L/R as a fraction of the neutral gap (conformed
+            template; mean of both eyes);
+- times: per shape after the factorisation, and the mapping per million target vertices.
+
+Correspondence is perfect (the true conformed template) unless ``--registration`` runs the real
+registration first (slower; what a user gets). Usage::
+
+    python benchmarks/transfer.py [--quick] [--registration] [--methods copy,paper,...] [--cases a,b]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import ground_truth as gt  # noqa: E402
+
+from faceapp.core import quality  # noqa: E402
+from faceapp.core.mapping import mesh_movement_map  # noqa: E402
+from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E402
+from faceapp.io.template import load_template  # noqa: E402
+
+#: method label -> (transfer method, options)
+METHOD_VARIANTS = {
+    "copy": ("copy", TransferOptions()),
+    "paper": ("paper", TransferOptions()),
+    "sumner": ("sumner", TransferOptions()),
+    "localmap": ("localmap", TransferOptions()),
+    "localmap-int": ("localmap", TransferOptions(localmap_integrate=True)),
+    "localmap-l0.1": ("localmap", TransferOptions(localmap_regularization=0.1)),
+    "localmap-l1": ("localmap", TransferOptions(localmap_regularization=1.0)),
+    "localmap-l100": ("localmap", TransferOptions(localmap_regularization=100.0)),
+}
+DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int")
+GROUPS = {"ict": "ICT GT meshes", "points": "noisy point clouds", "stretched": "stretched faces"}
+NARROW_TRIANGLES = 13120    # the ICT narrow face (the template's coverage) in the fan triangulation
+FACE_MATCH = 0.01           # a target point within this fraction of the face size of the ICT face
+
+
+def group_of(name: str) -> str:
+    if name.startswith("stretch"):
+        return "stretched"
+    if name.startswith("points"):
+        return "points"
+    return "ict"
+
+
+def relative_errors(predicted, truth):
+    """Per shape (s,): relative error, p95 and p99 of |error| / largest true displacement."""
+    error = np.linalg.norm(predicted - truth, axis=-1)
+    size = np.linalg.norm(truth, axis=-1)
+    largest = np.maximum(size.max(axis=-1), 1e-300)
+    rel = error.mean(axis=-1) / np.maximum(size.mean(axis=-1), 1e-300)
+    return rel, np.percentile(error, 95, axis=-1) / largest, np.percentile(error, 99, axis=-1) / largest
+
+
+class Truth:
+    """True deviations of a case on the template and on the target's face points."""
+
+    def __init__(self, case, template, source_deviations, ict_deviations):
+        from faceapp.core.correspondence import SurfaceIndex
+
+        linear = case.transform[:3, :3]
+        self.linear = linear
+        self.template = source_deviations @ linear.T                        # (s, n, 3)
+        face_name = gt.CASES[case.name][0]
+        identity = gt.face(face_name).vertices
+        tris = ict_head_triangles()
+        points = (case.mesh.vertices - case.transform[:3, 3]) @ np.linalg.inv(linear).T
+        index = SurfaceIndex(identity[:gt.ICT_HEAD_VERTICES], tris)
+        match = index.closest(points)
+        size_ict = case.face_size / float(np.cbrt(abs(np.linalg.det(linear))))
+        self.face = np.flatnonzero((match.triangles < NARROW_TRIANGLES) & (match.distances < FACE_MATCH * size_ict))
+        corners = tris[match.triangles[self.face]]
+        self.target = np.einsum("mk,smkd->smd", match.barycentric[self.face], ict_deviations[:, corners]) @ linear.T
+
+
+def ict_head_triangles() -> np.ndarray:
+    """(t, 3) int: fan triangulation of the ICT face + head-and-neck polygons (the ground truth's
+    head part; its first rows are the narrow face the template covers)."""
+    from faceapp.core.mesh import Mesh
+
+    neutral, _ = gt.ict_model()
+    offsets = neutral.face_offsets[:gt.ICT_HEAD_FACES + 1]
+    head = Mesh(neutral.vertices[:gt.ICT_HEAD_VERTICES], neutral.face_vertices[:offsets[-1]], offsets)
+    return head.triangles
+
+
+def ict_shape_deviations(shape_names) -> np.ndarray:
+    """(s, 26719, 3) float: the ICT shapes minus the neutral, in the template's shape order."""
+    folder = gt.shared_data_dir() / "ict-facekit" / "FaceXModel"
+    neutral, _ = gt.ict_model()
+
+    def positions(name):
+        with open(folder / f"{name}.obj", "rb") as handle:
+            lines = [line[2:] for line in handle if line.startswith(b"v ")]
+        return np.array(b" ".join(lines).split(), dtype=np.float64).reshape(-1, 3)
+
+    return np.stack([positions(n) - neutral.vertices for n in shape_names])
+
+
+def blink_remaining(conformed, deviations, level, shape_names) -> float:
+    """Mean over both eyes of the lid gap left by the blink, as a fraction of the neutral gap."""
+    from faceapp.core.mapping import opening_regions
+
+    regions = opening_regions(np.asarray(level.neutral), level.triangles, level.opening_sides, 0.5)
+    out = []
+    for eye, shape in (("eye_L", "eyeBlink_L"), ("eye_R", "eyeBlink_R")):
+        upper, lower = regions[f"{eye}_upper"], regions[f"{eye}_lower"]
+        side = np.asarray(level.opening_sides[f"{eye}_upper"])
+        corners = [side[0], side[-1]]
+        before = quality.opening_gap(conformed, level.triangles, upper, lower, corners)
+        after = quality.opening_gap(conformed + deviations[shape_names.index(shape)], level.triangles, upper, lower,
+                                    corners, reference=conformed)
+        out.append(after / before)
+    return float(np.mean(out))
+
+
+def conformed_of(case, template, registration: bool) -> tuple[np.ndarray, float]:
+    if not registration:
+        return case.true_positions["dense"], 0.0
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.pipeline.register import run_registration
+
+    landmarks = LandmarkSet(tuple(template.landmark_names), case.landmarks)
+    started = time.perf_counter()
+    result = run_registration(case.mesh, landmarks, None, template).result
+    return result.dense, time.perf_counter() - started
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the quick subset of cases")
+    parser.add_argument("--registration", action="store_true", help="through the real registration")
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                        help=f"comma separated among {', '.join(METHOD_VARIANTS)}")
+    parser.add_argument("--cases", default=None, help="comma separated case names (default all)")
+    args = parser.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    template = load_template()
+    level = template.dense
+    names = list(level.shape_names)
+    source = np.asarray(level.deviations, dtype=np.float64)
+    ict = ict_shape_deviations(names)
+    case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
+    rows = []
+    print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
+          f"{'blink':>6s} {'ms/shape':>9s} {'map s/Mv':>9s}", flush=True)
+    for case_name in case_names:
+        case = gt.make_case(case_name, template)
+        truth = Truth(case, template, source, ict)
+        conformed, reg_seconds = conformed_of(case, template, args.registration)
+        started = time.perf_counter()
+        movement = mesh_movement_map(case.mesh, conformed, level.triangles, opening_sides=level.opening_sides,
+                                     template_neutral=level.neutral, face_size=case.face_size)
+        map_seconds = time.perf_counter() - started
+        for label in methods:
+            method, options = METHOD_VARIANTS[label]
+            transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options)
+            t0 = time.perf_counter()
+            deviations = transfer.apply(source)
+            per_shape = (time.perf_counter() - t0) / len(names)
+            rel_tpl = relative_errors(deviations, truth.template)[0]
+            mapped = movement.apply(deviations)[:, truth.face]
+            rel_map, p95, p99 = relative_errors(mapped, truth.target)
+            blink = blink_remaining(conformed, deviations, level, names)
+            row = {"case": case_name, "group": group_of(case_name), "method": label, "rel_tpl": rel_tpl.mean(),
+                   "rel_map": rel_map.mean(), "p95": p95.mean(), "p99": p99.mean(), "p99_max": p99.max(),
+                   "blink": blink, "per_shape": per_shape,
+                   "map_per_mv": map_seconds / case.mesh.n_vertices * 1e6, "registration_s": reg_seconds}
+            rows.append(row)
+            print(f"{case_name:24s} {label:14s} {row['rel_tpl']:8.4f} {row['rel_map']:8.4f} {row['p95']:8.4f} "
+                  f"{row['p99']:8.4f} {blink:6.3f} {1000 * per_shape:9.2f} {row['map_per_mv']:9.2f}", flush=True)
+    print()
+    print("summary (mean over the cases of each group; rel = relative error of the mapped target)")
+    print(f"{'group':20s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p99 map':>8s} {'p99 worst':>9s} "
+          f"{'blink':>6s}")
+    for group, title in GROUPS.items():
+        for label in methods:
+            sel = [r for r in rows if r["group"] == group and r["method"] == label]
+            if not sel:
+                continue
+            mean = {k: float(np.mean([r[k] for r in sel])) for k in ("rel_tpl", "rel_map", "p99", "blink")}
+            worst = max(r["p99_max"] for r in sel)
+            print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
+                  f"{worst:9.4f} {mean['blink']:6.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

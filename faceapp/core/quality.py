@@ -1,0 +1,170 @@
+"""Quality checks of transferred expressions (what ``report.json`` calls ``quality``).
+
+All on arrays: the target (its own vertices and triangles, deviations in its vertex order) or
+the conformed template (the target's face in template topology). Lengths are reported as
+fractions of the face size.
+
+- :func:`flipped_triangles`: triangles whose normal turns over (more than 90 degrees) in a shape;
+- :func:`largest_displacement_outside`: how far anything moves off the face region;
+- :func:`mirror_pairs` / :func:`asymmetry`: left/right symmetry of symmetric AUs (and of the
+  L/R halves of sided ones), on the conformed template, whose vertices have mirror partners;
+- :func:`opening_gap`: the remaining gap between the lips or lids (blink closure, lip contact).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
+
+
+def _batch(deviations, n: int) -> FloatArray:
+    d = np.asarray(deviations, dtype=np.float64)
+    if d.ndim == 2:
+        d = d[None]
+    if d.ndim != 3 or d.shape[1:] != (n, 3):
+        raise ValueError(f"deviations must have shape (s, {n}, 3), got {np.shape(deviations)}")
+    return d
+
+
+#: triangles smaller than this fraction of the median neutral triangle are slivers, not counted
+SLIVER_AREA = 0.01
+
+
+def flipped_triangles(neutral, deviations, triangles, chunk: int = 8) -> IntArray:
+    """(s,) int: per shape, triangles whose normal turns by more than 90 degrees.
+
+    Slivers (neutral area below :data:`SLIVER_AREA` of the median, as decimated scans have by
+    the thousand) flip at the slightest motion without a visible fold and are not counted. The
+    registration's own measure (:func:`faceapp.core.metrics.flipped_triangle_mask`) also removes
+    a global rotation per pose, which a deviation from the neutral does not have.
+    neutral    : (n, 3) float
+    deviations : (s, n, 3) or (n, 3) float
+    triangles  : (t, 3) int
+    """
+    v = as_finite_points(neutral, "neutral")
+    f = as_triangles(triangles, len(v), "triangles")
+    d = _batch(deviations, len(v))
+    if len(f) == 0:
+        return np.zeros(len(d), np.int64)
+    before = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area = np.linalg.norm(before, axis=1)
+    keep = area >= SLIVER_AREA * np.median(area)
+    f, before = f[keep], before[keep]
+    counts = np.zeros(len(d), np.int64)
+    for start in range(0, len(d), chunk):
+        p = v[None] + d[start:start + chunk]
+        after = np.cross(p[:, f[:, 1]] - p[:, f[:, 0]], p[:, f[:, 2]] - p[:, f[:, 0]])
+        counts[start:start + chunk] = (np.einsum("td,std->st", before, after) < 0).sum(axis=1)
+    return counts
+
+
+def largest_displacement_outside(deviations, on_face, face_size: float) -> FloatArray:
+    """(s,) float: per shape, the largest displacement of a vertex off the face, / face size.
+
+    on_face : (n,) bool the vertices of the face region
+    """
+    mask = np.asarray(on_face, dtype=bool)
+    d = _batch(deviations, len(mask))
+    if mask.all():
+        return np.zeros(len(d))
+    return np.linalg.norm(d[:, ~mask], axis=2).max(axis=1) / float(face_size)
+
+
+def mirror_pairs(symmetric_neutral, axis: int = 0, tolerance: float = 0.02) -> IntArray:
+    """(n,) int: the mirror partner of every vertex of a left/right symmetric mesh (-1: none).
+
+    symmetric_neutral : (n, 3) float  a symmetric shape (the template's source neutral), mirrored
+                        by negating coordinate ``axis`` about its centre
+    tolerance         : a partner farther than this fraction of the bounding-box diagonal: none
+    """
+    from scipy.spatial import cKDTree
+
+    v = as_finite_points(symmetric_neutral, "symmetric_neutral")
+    centre = 0.5 * (v[:, axis].min() + v[:, axis].max())
+    mirrored = v.copy()
+    mirrored[:, axis] = 2 * centre - v[:, axis]
+    distance, index = cKDTree(v).query(mirrored, k=1)
+    size = float(np.linalg.norm(np.ptp(v, axis=0)))
+    return np.where(distance <= tolerance * size, index, -1).astype(np.int64)
+
+
+def reflection(rotation, axis: int = 0) -> FloatArray:
+    """(3, 3) float: the mirror of the template's ``axis`` carried into a frame rotated by ``rotation``."""
+    r = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+    flip = np.eye(3)
+    flip[axis, axis] = -1.0
+    return r @ flip @ r.T
+
+
+def asymmetry(deviation, mirrored_deviation, pairs, mirror) -> float:
+    """Relative left/right difference of two deviation fields on a mesh with mirror partners.
+
+    ``mean |d_i - M m_pair(i)| / mean |d_i|`` over vertices with a partner: 0 for a perfectly
+    symmetric expression (pass the same field twice) or for exactly mirrored L/R halves.
+    deviation, mirrored_deviation : (n, 3) float
+    pairs  : (n,) int mirror partner (-1: none)
+    mirror : (3, 3) float the reflection in the deviations' frame
+    """
+    d = np.asarray(deviation, dtype=np.float64)
+    m = np.asarray(mirrored_deviation, dtype=np.float64)
+    ok = np.asarray(pairs) >= 0
+    if not ok.any():
+        return float("nan")
+    diff = d[ok] - m[pairs[ok]] @ np.asarray(mirror).T
+    size = np.linalg.norm(d[ok], axis=1).mean()
+    return float(np.linalg.norm(diff, axis=1).mean() / size) if size > 0 else 0.0
+
+
+def opening_gap(vertices, triangles, upper_triangles, lower_triangles, corners, columns: int = 24,
+                central: float = 0.6, reference=None) -> float:
+    """The visible gap between the two sides of an opening (lips or lids), seen from the front.
+
+    The corner-to-corner line is cut into ``columns`` slices; in each slice of the central
+    ``central`` fraction, the gap is the height (across the opening, in the plane facing
+    forward) from the highest point of the lower side to the lowest point of the upper side,
+    0 when they touch or overlap. Returns the median over the slices.
+    vertices        : (n, 3) float
+    triangles       : (t, 3) int
+    upper_triangles : (a,) int triangles of the upper lip/lid (near the opening)
+    lower_triangles : (b,) int triangles of the lower lip/lid
+    corners         : (2,) int the opening's two corner vertices
+    reference       : (n, 3) float the pose that defines the directions (the neutral, so that a
+                      shape is measured in the same frame as the neutral); default ``vertices``
+    """
+    from faceapp.core.geometry import triangle_normals
+
+    v = as_finite_points(vertices, "vertices")
+    r = v if reference is None else as_finite_points(reference, "reference")
+    f = as_triangles(triangles, len(v), "triangles")
+    upper_t = f[np.asarray(upper_triangles, dtype=np.int64)]
+    lower_t = f[np.asarray(lower_triangles, dtype=np.int64)]
+    a, b = r[int(corners[0])], r[int(corners[1])]
+    axis = b - a
+    width = float(np.linalg.norm(axis))
+    if width == 0 or len(upper_t) == 0 or len(lower_t) == 0:
+        return float("nan")
+    axis /= width
+    forward = triangle_normals(r, np.concatenate([upper_t, lower_t]), unit=False).sum(axis=0)
+    forward -= (forward @ axis) * axis
+    up = np.cross(forward, axis)
+    up /= max(float(np.linalg.norm(up)), 1e-300)
+    upper, lower = np.unique(upper_t), np.unique(lower_t)
+    if (r[upper].mean(axis=0) - r[lower].mean(axis=0)) @ up < 0:
+        up = -up
+    a = v[int(corners[0])]
+    # the surfaces, densely sampled (a few vertices per slice would overstate the gap)
+    from faceapp.core.correspondence import surface_samples
+
+    points_up = np.vstack([surface_samples(v, upper_t, count=256 * len(upper_t))[0], v[upper]])
+    points_low = np.vstack([surface_samples(v, lower_t, count=256 * len(lower_t))[0], v[lower]])
+    along_up, along_low = (points_up - a) @ axis / width, (points_low - a) @ axis / width
+    height_up, height_low = (points_up - a) @ up, (points_low - a) @ up
+    edges = np.linspace(0.5 - central / 2, 0.5 + central / 2, columns + 1)
+    gaps = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        u = (along_up >= lo) & (along_up < hi)
+        w = (along_low >= lo) & (along_low < hi)
+        if u.any() and w.any():
+            gaps.append(max(0.0, float(height_up[u].min() - height_low[w].max())))
+    return float(np.median(gaps)) if gaps else float("nan")

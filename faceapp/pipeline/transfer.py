@@ -1,0 +1,360 @@
+"""Pipeline stage: source expressions -> the conformed template -> the user's own target.
+
+:func:`transfer_to_target` takes a finished registration (the conformed dense template and the
+face size) and the target mesh, transfers every source shape and every AU of the template's AU
+table with one :class:`faceapp.core.transfer.Transfer` (factored once), maps them onto the
+target with one :class:`faceapp.core.mapping.MovementMap` (one sparse product per batch), and
+measures the result (:func:`quality_report`). :func:`write_shapes` writes
+``shapes/<name>.ply`` (the full target, its own vertex order) for each of them.
+
+:func:`cut_openings` cuts a target whose lips or lids are fused (a scan) open along the
+conformed template's lip/lid line, so that jawOpen opens the mouth and a blink closes the eye.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from faceapp.core.mesh import Mesh
+
+#: the transfer is done on this template level (the registration's final level)
+LEVEL = "dense"
+#: AU (FACS number) pairs whose halves mirror each other, and shapes that should be symmetric
+BLINK_SHAPES = {"eye_L": "eyeBlink_L", "eye_R": "eyeBlink_R"}
+#: a lid or lip gap below this fraction of the face size counts as closed in the neutral
+OPEN_GAP = 0.01
+#: a fused opening has target edges joining its upper and lower side along this much of its width
+FUSED_COVERAGE = 0.5
+#: ... and cutting needs at least this many of them
+FUSED_EDGES = 3
+#: target vertices within this fraction of the face size of an opening's corner are not cut
+CORNER_RADIUS = 0.02
+
+
+@dataclass(frozen=True, eq=False)
+class TargetTransfer:
+    """Every source shape and AU transferred onto one target.
+
+    method          : the transfer method used
+    names           : the 55 source shape names, then the AU keys
+    kinds           : "shape" or "au" per name
+    template_deltas : (k, n, 3) float32 deviations on the conformed template (target frame)
+    target_deltas   : (k, N, 3) float32 deviations of the target, in its own vertex order
+    movement        : the :class:`faceapp.core.mapping.MovementMap` used
+    conformed       : (n, 3) float the conformed template the deltas were transferred to
+    quality         : the quality report (JSON-ready), or {} when not computed
+    timings_s       : {"transfer", "mapping", "quality"} seconds
+    """
+
+    method: str
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    template_deltas: np.ndarray
+    target_deltas: np.ndarray
+    movement: object
+    conformed: np.ndarray
+    quality: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+
+    def delta(self, name: str) -> np.ndarray:
+        """(N, 3) float32: the target deviation of one shape or AU."""
+        return self.target_deltas[self.names.index(name)]
+
+    def report(self) -> dict:
+        """The ``transfer`` section of report.json."""
+        return {"method": self.method, "level": LEVEL, "shape_count": len(self.names),
+                "source_shapes": self.kinds.count("shape"), "aus": self.kinds.count("au"),
+                "target_vertices": int(self.target_deltas.shape[1])}
+
+
+def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
+    """(names, kinds, (k, n, 3) float64): every source shape, then every AU of the AU table."""
+    lvl = template.level(level)
+    names = list(lvl.shape_names)
+    kinds = ["shape"] * len(names)
+    deviations = [np.asarray(lvl.deviations, dtype=np.float64)]
+    if aus:
+        names += [entry.key for entry in template.aus]
+        kinds += ["au"] * len(template.aus)
+        deviations.append(np.stack([template.au_deviation(lvl, entry.key) for entry in template.aus]))
+    return tuple(names), tuple(kinds), np.concatenate(deviations)
+
+
+def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
+                       options=None, mapping_options=None, aus: bool = True,
+                       quality: bool = True) -> TargetTransfer:
+    """Transfer every source shape (and AU) onto the target.
+
+    target      : the user's target mesh or point cloud (its own topology and order)
+    conformed   : (n, 3) float the conformed dense template (registration result, target frame)
+    template    : faceapp.io.template.Template
+    face_size   : the target's face size (landmark bounding-box diagonal)
+    method      : a :data:`faceapp.core.transfer.METHODS` name (default: the benchmark's choice)
+    """
+    from faceapp.core.mapping import mesh_movement_map
+    from faceapp.core.transfer import DEFAULT_METHOD, prepare_transfer
+
+    method = method or DEFAULT_METHOD
+    lvl = template.level(LEVEL)
+    conformed = np.asarray(conformed, dtype=np.float64)
+    names, kinds, source = source_deviations(template, LEVEL, aus)
+    t0 = time.perf_counter()
+    transfer = prepare_transfer(method, lvl.neutral, conformed, lvl.triangles, lvl.rim, options)
+    template_deltas = transfer.apply(source)
+    t1 = time.perf_counter()
+    movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
+                                 template_neutral=lvl.neutral,
+                                 face_size=face_size, options=mapping_options)
+    target_deltas = movement.apply(template_deltas).astype(np.float32)
+    t2 = time.perf_counter()
+    result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
+                            conformed, timings_s={"transfer": t1 - t0, "mapping": t2 - t1})
+    if quality:
+        report = quality_report(target, conformed, template, result, face_size)
+        result.quality.update(report)
+        result.timings_s["quality"] = time.perf_counter() - t2
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# quality
+
+
+def _opening_sets(conformed, template, zone=None):
+    """{opening: (upper triangles, lower triangles, corner vertices)} of the template's lips and lids."""
+    from faceapp.core.mapping import MappingOptions, opening_regions
+
+    lvl = template.level(LEVEL)
+    zone = MappingOptions().opening_zone if zone is None else zone
+    regions = opening_regions(np.asarray(lvl.neutral), lvl.triangles, lvl.opening_sides, zone)
+    out = {}
+    for opening in lvl.openings:
+        side = np.asarray(lvl.opening_sides[f"{opening}_upper"])
+        out[opening] = (regions[f"{opening}_upper"], regions[f"{opening}_lower"], np.array([side[0], side[-1]]))
+    return out
+
+
+def quality_report(target: Mesh, conformed, template, result: TargetTransfer, face_size: float) -> dict:
+    """The quality section of report.json (see :mod:`faceapp.core.quality`)."""
+    from faceapp.core import quality
+    from faceapp.core.rigid import similarity_from_points
+
+    lvl = template.level(LEVEL)
+    names = result.names
+    deltas = result.target_deltas
+    report: dict = {}
+    # flipped triangles on the target's own triangulation (the conformed template for a cloud)
+    if target.is_points:
+        flipped = quality.flipped_triangles(conformed, result.template_deltas, lvl.triangles)
+        on_face = flipped
+        report["flipped_triangles_on"] = "conformed template"
+    else:
+        flipped = quality.flipped_triangles(target.vertices, deltas, target.triangles)
+        face_triangles = target.triangles[result.movement.on_face[target.triangles].all(axis=1)]
+        on_face = quality.flipped_triangles(target.vertices, deltas, face_triangles)
+        report["flipped_triangles_on"] = "target"
+    report["flipped_triangles"] = {
+        "total": int(flipped.sum()), "shapes_with_flips": int((flipped > 0).sum()),
+        "on_face_total": int(on_face.sum()),
+        "per_shape": {n: int(c) for n, c in zip(names, flipped) if c},
+        "on_face_per_shape": {n: int(c) for n, c in zip(names, on_face) if c},
+        "about": "triangles a shape turns over (slivers not counted); on_face: all corners on the face region"}
+    outside = quality.largest_displacement_outside(deltas, result.movement.on_face, face_size)
+    worst = int(np.argmax(outside))
+    report["displacement_outside_face"] = {"max": float(outside[worst]), "shape": names[worst],
+                                           "units": "fraction of face size"}
+    # symmetry, on the conformed template (mirror partners from the symmetric source)
+    pairs = quality.mirror_pairs(lvl.neutral)
+    rotation = similarity_from_points(lvl.neutral, conformed).rotation
+    target_mirror = quality.reflection(rotation)
+    source_mirror = quality.reflection(np.eye(3))
+    _, _, source = source_deviations(template, LEVEL, aus=True)
+    index = {n: i for i, n in enumerate(names)}
+    symmetry = {}
+    for entry in template.aus:
+        if entry.side == "both":
+            a = b = entry.key
+        elif entry.side == "L" and entry.key.replace("L", "R", 1) in index:
+            a, b = entry.key, entry.key.replace("L", "R", 1)
+        else:
+            continue
+        symmetry[entry.key if a == b else f"{a}/{b}"] = {
+            "target": quality.asymmetry(result.template_deltas[index[a]], result.template_deltas[index[b]], pairs,
+                                        target_mirror),
+            "source": quality.asymmetry(source[index[a]], source[index[b]], pairs, source_mirror)}
+    report["asymmetry"] = {"about": "mean |d - mirrored d| / mean |d| on the face; 'source' is the "
+                                    "template's own", "aus": symmetry}
+    # lids and lips
+    sets = _opening_sets(conformed, template)
+    openings = {}
+    for opening, (upper, lower, corners) in sets.items():
+        gap = quality.opening_gap(conformed, lvl.triangles, upper, lower, corners) / face_size
+        entry = {"neutral_gap": gap, "open": bool(gap > OPEN_GAP)}
+        if opening in BLINK_SHAPES and BLINK_SHAPES[opening] in index:
+            shape = BLINK_SHAPES[opening]
+            closed = quality.opening_gap(conformed + result.template_deltas[index[shape]], lvl.triangles,
+                                         upper, lower, corners, reference=conformed) / face_size
+            entry[shape] = {"gap": closed, "remaining": closed / gap if gap > 0 else None}
+        if opening == "mouth" and "jawOpen" in index:
+            jaw = conformed + result.template_deltas[index["jawOpen"]]
+            opened = quality.opening_gap(jaw, lvl.triangles, upper, lower, corners, reference=conformed) / face_size
+            entry["jawOpen"] = {"gap": opened}
+            if "mouthClose" in index:
+                shut = quality.opening_gap(jaw + result.template_deltas[index["mouthClose"]], lvl.triangles,
+                                           upper, lower, corners, reference=conformed) / face_size
+                entry["jawOpen+mouthClose"] = {"gap": shut, "remaining": shut / opened if opened > 0 else None}
+        openings[opening] = entry
+    fused = fused_openings(target, result.movement, conformed, template, face_size)
+    for opening, (count, coverage) in fused.items():
+        openings[opening]["fused_edges"] = count
+        openings[opening]["fused_coverage"] = coverage
+        openings[opening]["fused"] = bool(coverage >= FUSED_COVERAGE)
+    report["openings"] = openings
+    return report
+
+
+def fused_openings(target: Mesh, movement, conformed, template, face_size: float) -> dict:
+    """{opening: (edges, coverage)}: target edges on the face joining the opening's upper and lower
+    side between its corners, and the fraction of the opening's width they span.
+
+    A target whose lips (or lids) are one continuous surface, as scans have them, has a row of
+    such edges all along the lip line (coverage near 1); a target with a real opening has none,
+    or a few at the corners or behind (a mouth or eye socket joins the lips or lids there, but
+    off the face surface). Point clouds: {}.
+    """
+    if target.is_points:
+        return {}
+    lvl = template.level(LEVEL)
+    out = {}
+    for opening in lvl.openings:
+        upper = movement.sides.get(f"{opening}_upper", np.zeros(0, np.int64))
+        lower = movement.sides.get(f"{opening}_lower", np.zeros(0, np.int64))
+        crossing = _crossing_edges(target, upper, lower, conformed, lvl, opening, face_size)
+        crossing = crossing[movement.on_face[crossing].all(axis=1)] if len(crossing) else crossing
+        out[opening] = (int(len(crossing)), _coverage(target.vertices[crossing].mean(axis=1) if len(crossing)
+                                                      else np.zeros((0, 3)), conformed, lvl, opening))
+    return out
+
+
+def _coverage(points, conformed, lvl, opening, bins: int = 20) -> float:
+    """Fraction of the central 80% of an opening's width with a point (projected on its axis)."""
+    ends = np.asarray(lvl.opening_sides[f"{opening}_upper"])[[0, -1]]
+    start, end = np.asarray(conformed)[ends]
+    width = float(np.linalg.norm(end - start))
+    along = (np.asarray(points) - start) @ ((end - start) / width) / width
+    hit = np.unique(np.floor((along[(along >= 0.1) & (along < 0.9)] - 0.1) / 0.8 * bins).astype(int))
+    return float(len(hit) / bins)
+
+
+def _crossing_edges(target: Mesh, upper, lower, conformed, lvl, opening, face_size) -> np.ndarray:
+    """(c, 2) int target edges with one end on each side of ``opening``, away from its corners."""
+    side = np.zeros(target.n_vertices, np.int8)
+    side[upper] = 1
+    side[lower] = 2
+    e = target.edges
+    crossing = e[((side[e[:, 0]] == 1) & (side[e[:, 1]] == 2)) | ((side[e[:, 0]] == 2) & (side[e[:, 1]] == 1))]
+    mid = target.vertices[crossing].mean(axis=1)
+    return crossing[_between_corners(mid, conformed, lvl, opening, face_size)]
+
+
+def _between_corners(points, conformed, lvl, opening, face_size) -> np.ndarray:
+    """(m,) bool: points between an opening's two corners (along its axis) and not near them."""
+    ends = np.asarray(lvl.opening_sides[f"{opening}_upper"])[[0, -1]]
+    start, end = np.asarray(conformed)[ends]
+    width = float(np.linalg.norm(end - start))
+    along = (np.asarray(points) - start) @ ((end - start) / width) / width
+    near = np.minimum(np.linalg.norm(points - start, axis=1), np.linalg.norm(points - end, axis=1))
+    return (along > 0) & (along < 1) & (near > CORNER_RADIUS * face_size)
+
+
+# ---------------------------------------------------------------------------------------------
+# closed mouths and eyes
+
+
+def cut_openings(target: Mesh, conformed, template, *, face_size: float, openings=None,
+                 mapping_options=None) -> tuple[Mesh, dict]:
+    """Cut fused lips and lids of a target open along the conformed template's lip/lid lines.
+
+    A scan's lips are one continuous surface, so jawOpen could only stretch them. Where a row
+    of target edges joins the upper and the lower side of an opening (:func:`fused_openings`),
+    every polygon is given the side of most of its vertices, and each vertex used by polygons
+    of both sides (between the corners, not at them: there the lips really meet) is duplicated: the lower
+    side's polygons use the copy. The result has a new boundary along the lip (lid) line; its
+    two rims map to their own lip or lid. Vertex order: the target's vertices first (unchanged),
+    then the copies. Per-vertex colours and normals are copied with them; per-corner UVs stay.
+
+    openings : the openings to consider (default all: "mouth", "eye_L", "eye_R")
+    returns  : (the cut mesh, {opening: {"fused_edges", "cut_vertices"}})
+    """
+    from dataclasses import replace
+
+    from faceapp.core.mapping import mesh_movement_map
+
+    if target.is_points:
+        return target, {}
+    lvl = template.level(LEVEL)
+    conformed = np.asarray(conformed, dtype=np.float64)
+    movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
+                                 template_neutral=lvl.neutral,
+                                 face_size=face_size, options=mapping_options)
+    fv = target.face_vertices.copy()
+    face_of_corner = np.repeat(np.arange(target.n_faces), target.face_sizes)
+    copies = []
+    info = {}
+    n = target.n_vertices
+    for opening in openings or lvl.openings:
+        upper = movement.sides.get(f"{opening}_upper", np.zeros(0, np.int64))
+        lower = movement.sides.get(f"{opening}_lower", np.zeros(0, np.int64))
+        crossing = _crossing_edges(target, upper, lower, conformed, lvl, opening, face_size)
+        info[opening] = {"fused_edges": int(len(crossing)), "cut_vertices": 0}
+        if len(crossing) < FUSED_EDGES:
+            continue
+        side = np.zeros(n, np.int8)
+        side[upper] = 1
+        side[lower] = 2
+        corner_side = side[target.face_vertices]
+        ups = np.bincount(face_of_corner, weights=corner_side == 1, minlength=target.n_faces)
+        lows = np.bincount(face_of_corner, weights=corner_side == 2, minlength=target.n_faces)
+        face_side = np.where(lows > ups, 2, np.where(ups > 0, 1, 0))
+        # vertices used by polygons of both sides, away from the corners
+        corner_face_side = face_side[face_of_corner]
+        on_upper = np.zeros(n, bool)
+        on_lower = np.zeros(n, bool)
+        on_upper[target.face_vertices[corner_face_side == 1]] = True
+        on_lower[target.face_vertices[corner_face_side == 2]] = True
+        candidates = np.flatnonzero(on_upper & on_lower)
+        split = candidates[_between_corners(target.vertices[candidates], conformed, lvl, opening, face_size)]
+        if len(split) == 0:
+            continue
+        new_index = np.full(n, -1, np.int64)
+        new_index[split] = n + sum(len(c) for c in copies) + np.arange(len(split))
+        use_copy = (corner_face_side == 2) & (new_index[target.face_vertices] >= 0)
+        fv[use_copy] = new_index[target.face_vertices[use_copy]]
+        copies.append(split)
+        info[opening]["cut_vertices"] = int(len(split))
+    if not copies:
+        return target, info
+    source = np.concatenate(copies)
+    vertices = np.concatenate([target.vertices, target.vertices[source]])
+    colors = None if target.colors is None else np.concatenate([target.colors, target.colors[source]])
+    normals = None if target.vertex_normals is None else np.concatenate([target.vertex_normals,
+                                                                         target.vertex_normals[source]])
+    cut = replace(target, vertices=vertices, face_vertices=fv, colors=colors, vertex_normals=normals)
+    return cut, info
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+
+
+def write_shapes(out_dir, target: Mesh, result: TargetTransfer, formats=("ply",), progress=None, cancel=None):
+    """Write ``out_dir/shapes/<name>.ply`` for every shape and AU (atomic folder); returns paths."""
+    from pathlib import Path
+
+    from faceapp.io.export_frames import write_shapes as write
+
+    return write(Path(out_dir) / "shapes", target, result.names, result.target_deltas, formats,
+                 progress=progress, cancel=cancel)

@@ -1,0 +1,179 @@
+"""The transfer stage of the pipeline: every shape and AU onto a target, quality, shapes export,
+closed mouths cut open, and ``faceapp run`` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import faceapp
+from faceapp.core.mesh import Mesh
+from faceapp.io.template import load_template
+from faceapp.pipeline.transfer import cut_openings, fused_openings, transfer_to_target, write_shapes
+from transfer_cases import ict_neutral_mesh, ict_positions, relative_errors
+
+
+@pytest.fixture(scope="module")
+def template():
+    return load_template()
+
+
+@pytest.fixture(scope="module")
+def face_size(template):
+    return float(np.linalg.norm(np.ptp(template.dense.landmark_positions(), axis=0)))
+
+
+@pytest.fixture(scope="module")
+def ict_result(template, face_size):
+    # the ICT head itself, with its exact conformed template (the template lies on it)
+    return transfer_to_target(ict_neutral_mesh(), template.dense.neutral, template, face_size=face_size)
+
+
+def test_every_shape_and_au_reaches_the_target(template, ict_result):
+    mesh = ict_neutral_mesh()
+    assert ict_result.names[:55] == template.dense.shape_names
+    assert len(ict_result.names) == 55 + len(template.aus)
+    assert ict_result.target_deltas.shape == (len(ict_result.names), mesh.n_vertices, 3)
+    # perfect correspondence: the mapped shapes are the ICT shapes on the face
+    for name in ("jawOpen", "mouthSmile_L"):
+        truth = ict_positions(name) - mesh.vertices
+        rel = relative_errors(ict_result.delta(name)[None, :6706], truth[None, :6706])[0][0]
+        assert rel < 0.06, (name, rel)
+    # an AU is its weighted shapes (the default method is linear in the deviation)
+    entry = template.au("AU12")
+    combined = sum(w * ict_result.delta(s).astype(np.float64) for s, w in entry.shapes.items())
+    assert np.abs(ict_result.delta("AU12") - combined).max() <= 1e-4 * np.abs(combined).max()
+    assert set(ict_result.timings_s) >= {"transfer", "mapping", "quality"}
+
+
+def test_quality_report_on_the_ict_head(template, ict_result):
+    q = ict_result.quality
+    json.dumps(q)                                                    # JSON-ready
+    assert q["flipped_triangles_on"] == "target"
+    # on the face, about as few flips as the ICT shapes themselves make on this mesh (jawOpen 52,
+    # mouthSmile_L 8; most are at the inner lips); off the face the mouth socket follows the
+    # nearest lip and folds (see the report of issue 4)
+    flips = q["flipped_triangles"]["on_face_per_shape"]
+    assert flips.get("jawOpen", 0) <= 60 and flips.get("mouthSmile_L", 0) <= 20 and flips.get("browInnerUp_L", 0) <= 2
+    openings = q["openings"]
+    for eye, blink in (("eye_L", "eyeBlink_L"), ("eye_R", "eyeBlink_R")):
+        assert openings[eye]["open"]
+        # the template's own blink leaves about 12% of the lid gap (its resolution at the lid
+        # margin); the transfer must not add to that
+        assert openings[eye][blink]["remaining"] <= 0.15
+        assert not openings[eye]["fused"]
+    mouth = openings["mouth"]
+    assert mouth["jawOpen"]["gap"] > 0.05                             # fraction of face size
+    assert mouth["jawOpen+mouthClose"]["remaining"] <= 0.25
+    assert not mouth["fused"]                                          # ICT lips touch but are separate
+    symmetry = q["asymmetry"]["aus"]
+    assert symmetry["AU12"]["target"] == pytest.approx(symmetry["AU12"]["source"], abs=0.05)
+    assert q["displacement_outside_face"]["max"] < 0.5
+
+
+def test_shapes_are_written_in_the_targets_own_order(template, face_size, tmp_path):
+    from faceapp.io.meshes import load_mesh
+
+    level = template.dense
+    rng = np.random.default_rng(2)
+    order = rng.permutation(level.n_vertices)
+    target = Mesh.from_triangles(level.neutral[order], np.argsort(order)[level.triangles])
+    result = transfer_to_target(target, level.neutral, template, face_size=face_size, quality=False)
+    paths = write_shapes(tmp_path, target, result)
+    files = sorted(p.name for p in (tmp_path / "shapes").glob("*.ply"))
+    assert len(files) == len(result.names)
+    assert "mouthSmile_L.ply" in files and "AU12L.ply" in files and "AU12.ply" in files
+    back = load_mesh(tmp_path / "shapes" / "jawOpen.ply").mesh
+    expected = target.vertices + result.delta("jawOpen")
+    assert back.n_vertices == target.n_vertices
+    assert np.abs(back.vertices - expected).max() <= 1e-5 * np.abs(expected).max()
+    assert paths
+
+
+def test_transfer_methods_are_selectable(template, face_size):
+    target = Mesh.from_triangles(template.dense.neutral, template.dense.triangles)
+    deltas = {}
+    for method in ("copy", "paper", "localmap", "sumner"):
+        result = transfer_to_target(target, template.dense.neutral, template, face_size=face_size, method=method,
+                                    aus=False, quality=False)
+        assert result.method == method
+        deltas[method] = result.delta("jawOpen")
+    # a self-transfer: copy and localmap are exact, the gradient methods close
+    jaw = np.asarray(template.dense.deviation("jawOpen"))
+    assert np.abs(deltas["copy"] - jaw).max() < 1e-5
+    assert np.abs(deltas["localmap"] - jaw).max() < 1e-4
+    for method in ("paper", "sumner"):
+        assert relative_errors(deltas[method][None], jaw[None])[0][0] < 0.3
+
+
+@pytest.fixture(scope="module")
+def male_head(template):
+    """The shared male-head scan (fused lips and lids), registered with its checked landmarks."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.pipeline.register import run_registration
+
+    folder = faceapp.shared_data_dir() / "targets" / "male-head"
+    mesh = load_mesh(folder / "face.obj").mesh
+    landmarks = read_landmarks(faceapp.resources_dir().parent / "tests" / "data" / "landmarks" / "male-head.json",
+                               known_names=template.landmark_names)
+    result = run_registration(mesh, landmarks, None, template).result
+    return mesh, result.dense, result.face_size
+
+
+@pytest.mark.slow
+def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
+    mesh, conformed, size = male_head
+    result = transfer_to_target(mesh, conformed, template, face_size=size, aus=False, quality=False)
+    fused = fused_openings(mesh, result.movement, conformed, template, size)
+    assert fused["mouth"][0] >= 10 and fused["mouth"][1] >= 0.8
+    cut, info = cut_openings(mesh, conformed, template, face_size=size, openings=("mouth",))
+    assert info["mouth"]["cut_vertices"] >= 10
+    assert cut.n_faces == mesh.n_faces and cut.n_vertices > mesh.n_vertices
+    assert np.array_equal(cut.vertices[:mesh.n_vertices], mesh.vertices)
+    assert len(cut.boundary_edges) > len(mesh.boundary_edges) + 10       # a new boundary along the lip line
+    opened = transfer_to_target(cut, conformed, template, face_size=size, aus=False, quality=False)
+    after = fused_openings(cut, opened.movement, conformed, template, size)
+    assert after["mouth"][1] < 0.5 and after["mouth"][0] < fused["mouth"][0] // 4
+    # jawOpen now opens the mouth: each cut vertex and its copy part, one with each lip
+    copies = np.arange(mesh.n_vertices, cut.n_vertices)
+    originals = _originals(mesh, cut)
+    jaw = opened.delta("jawOpen")
+    parting = np.linalg.norm(jaw[copies] - jaw[originals], axis=1)
+    largest = np.linalg.norm(jaw, axis=1).max()
+    assert np.median(parting) > 0.3 * largest
+    sides = opened.movement.sides
+    in_mouth = np.isin(copies, sides["mouth_lower"])
+    assert in_mouth.mean() > 0.9
+    assert np.isin(originals[in_mouth], sides["mouth_upper"]).mean() > 0.9
+
+
+def _originals(mesh, cut):
+    """The original vertex of every copy (same position; the copies come after the originals)."""
+    from scipy.spatial import cKDTree
+
+    copies = cut.vertices[mesh.n_vertices:]
+    _, index = cKDTree(mesh.vertices).query(copies)
+    return index
+
+
+@pytest.mark.slow
+def test_faceapp_run_writes_shapes_and_the_report(tmp_path, template):
+    from faceapp.cli.main import main
+
+    target = faceapp.shared_data_dir() / "targets" / "mediapipe-canonical" / "canonical_face_model.obj"
+    landmarks = faceapp.resources_dir().parent / "tests" / "data" / "landmarks" / "mediapipe-canonical.json"
+    out = tmp_path / "run"
+    code = main(["run", str(target), "--landmarks", str(landmarks), "--out", str(out), "--export", "shapes",
+                 "--method", "copy"])
+    assert code == 0
+    files = sorted(p.stem for p in (out / "shapes").glob("*.ply"))
+    assert set(files) == set(template.dense.shape_names) | {a.key for a in template.aus}
+    report = json.loads((out / "report.json").read_text())
+    assert report["transfer"]["method"] == "copy"
+    assert report["transfer"]["shape_count"] == len(files)
+    assert report["timings_s"]["transfer"] > 0 and report["timings_s"]["mapping"] > 0
+    assert "openings" in report["quality"] and "flipped_triangles" in report["quality"]
+    assert report["registration"]["status"] == "ok"
