@@ -15,7 +15,8 @@
 Views (``--view``): ``front``, ``left``/``right`` (three-quarter, 40 degrees), ``profile_left``/
 ``profile_right``, ``below``/``above`` (30 degrees), relative to the face's own frame (from the
 landmarks already placed: at least 3), or ``OUT[/UP]`` in world terms (``+z``, ``-y/+z``,
-``0,0.3,-1/0,1,0``; see :mod:`faceapp.tools.landmark_sheet`). ``--turn`` / ``--tilt`` add
+``0,0.3,-1/0,1,0``; see :mod:`faceapp.tools.landmark_sheet`; write ``--view=-z`` when it starts with
+a minus). ``--turn`` / ``--tilt`` add
 degrees towards the subject's left / from above. ``--center`` is a point ``x,y,z`` or the
 middle of named landmarks (``eye_outer_L,eye_inner_L``); ``--zoom`` the image width as a
 fraction of the face size (default 1.6: the whole face).
