@@ -7,12 +7,15 @@ Prints one table. Rows:
 
 - ``gt``: every ground-truth case of :mod:`ground_truth` (``--quick``: its quick subset):
   correspondence error (conformed dense vertex vs its true position: mean, p95), surface fit
-  error (template -> target: mean, p95, max), all as % of face size; flipped triangles;
+  error (template -> target: mean, p95, max), all as % of face size; flipped triangles (and
+  those of the true positions: some ICT identities fold a triangle at a mouth corner);
   seconds for the surface index, rigid (+affine), coarse, dense and the total;
 - ``amberg`` / ``sumner``: the same target, landmarks (barycentric on the dense template) and
   rigid start (faceapp's rigid stage: landmark similarity + scaled ICP) through
-  ``trimesh.registration.nricp_amberg`` / ``nricp_sumner`` with their default schedules and the
-  distance threshold set to 10% of the face size; they take 5-60 s each, so only
+  ``trimesh.registration.nricp_amberg`` / ``nricp_sumner`` with their default schedules, face
+  normals (``use_vertex_normals=False``: trimesh's interpolated normals turn NaN on slivers of the
+  decimated targets and amberg's system becomes singular) and the distance threshold set to 10%
+  of the face size; they take 5-60 s each, so only
   :data:`TRIMESH_CASES` (``--quick``: the first two) run, listed in the table;
 - ``shared``: every shared target with a landmark file ``tests/data/landmarks/<folder>.json``
   (others are listed as skipped): fit error, flipped triangles, status and time.
@@ -66,6 +69,8 @@ def run_faceapp(case, template, options):
     t = result.timings_s
     row = {"kind": "gt", "case": case.name, "method": "faceapp", "corr": corr, "fit": fit,
            "flipped": metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles),
+           "flipped_truth": metrics.flipped_triangles(template.dense.neutral, case.true_positions["dense"],
+                                                      template.dense.triangles),
            "t_index": t_index, "t_rigid": t["rigid"] + t["affine"], "t_coarse": t["nonrigid_coarse"],
            "t_dense": t["nonrigid_dense"], "t_total": total}
     return row, result, index
@@ -83,11 +88,14 @@ def run_trimesh(case, template, result, index, method: str):
     source = trimesh.Trimesh(start, level.triangles, process=False)
     target = case.mesh.vertices if case.mesh.is_points else case.mesh.to_trimesh()
     fn = trimesh.registration.nricp_amberg if method == "amberg" else trimesh.registration.nricp_sumner
+    # point clouds: trimesh needs use_faces=False; meshes: its interpolated vertex normals turn
+    # NaN on the decimated targets' slivers and make amberg's system singular, so face normals
+    extra = {"use_faces": False} if case.mesh.is_points else {"use_vertex_normals": False}
     t0 = time.perf_counter()
     try:
         vertices = fn(source, target, source_landmarks=(np.asarray(level.landmark_triangles),
                                                         np.asarray(level.landmark_barycentric)),
-                      target_positions=case.landmarks, distance_threshold=0.1 * case.face_size)
+                      target_positions=case.landmarks, distance_threshold=0.1 * case.face_size, **extra)
     except Exception as error:  # noqa: BLE001 - a benchmark row records a competitor's failure
         return {"kind": method, "case": case.name, "method": method, "error": f"{type(error).__name__}: {error}",
                 "t_total": time.perf_counter() - t0}
@@ -136,7 +144,7 @@ def run_shared(template, options):
 
 def print_table(rows) -> None:
     head = (f"{'kind':7s} {'case':22s} {'method':8s} {'corr mean':>9s} {'corr p95':>8s} {'fit mean':>8s} "
-            f"{'fit p95':>7s} {'fit max':>7s} {'flip':>4s} {'index':>6s} {'rigid':>6s} {'coarse':>6s} "
+            f"{'fit p95':>7s} {'fit max':>7s} {'flip':>4s} {'true':>4s} {'index':>6s} {'rigid':>6s} {'coarse':>6s} "
             f"{'dense':>6s} {'total':>6s}")
     print(head)
     print("-" * len(head))
@@ -153,10 +161,11 @@ def print_table(rows) -> None:
 
         print(f"{r['kind']:7s} {r['case']:22s} {r['method']:8s} {_pct(corr.get('mean')):>9s} "
               f"{_pct(corr.get('p95')):>8s} {_pct(fit.get('mean')):>8s} {_pct(fit.get('p95')):>7s} "
-              f"{_pct(fit.get('max')):>7s} {r.get('flipped', '-'):>4} {sec('t_index')} {sec('t_rigid')} "
+              f"{_pct(fit.get('max')):>7s} {r.get('flipped', '-'):>4} {r.get('flipped_truth', '-'):>4} {sec('t_index')} {sec('t_rigid')} "
               f"{sec('t_coarse')} {sec('t_dense')} {sec('t_total')}"
               + (f"  {r['status']}" if "status" in r else ""))
-    print("errors in % of face size (diagonal of the 44 landmarks' bounding box); times in seconds")
+    print("errors in % of face size (diagonal of the 44 landmarks' bounding box); times in seconds; "
+          "flip: flipped triangles of the result, true: of the true positions (some ICT identities fold one)")
 
 
 def main(argv=None) -> int:

@@ -43,7 +43,7 @@ from faceapp.core.geometry import vertex_normals
 from faceapp.core.rigid import Affine, Similarity, affine_icp, scaled_icp, similarity_from_points
 from faceapp.core.types import FloatArray, as_finite_points
 
-SMOOTHNESS_TERMS = ("bending", "membrane", "edge_length")
+SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length")
 STAGES = ("rigid", "affine", "coarse", "dense")
 
 
@@ -214,6 +214,54 @@ def uniform_laplacian(triangles, n_vertices: int):
     return (sp.identity(n_vertices, format="csr") - inv @ adjacency).tocsr()
 
 
+def gradient_jump_operator(vertices, triangles):
+    """(3 e, n) sparse: the jump of the piecewise-linear gradient across every interior edge.
+
+    For a scalar per vertex ``f``, row block e gives ``sqrt(a_e) (grad_t f - grad_s f)`` with
+    ``t, s`` the two triangles of edge e and ``a_e`` a third of their area sum, divided by the
+    mean edge length squared so that the rows are unitless like the uniform Laplacian's. Its
+    null space holds every linear function on a flat mesh and the boundary has no rows of its
+    own, so a displacement is extrapolated linearly to the rim instead of being held constant
+    there (what the uniform Laplacian's one-sided boundary rows do).
+    """
+    import scipy.sparse as sp
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(triangles, dtype=np.int64)
+    t = len(f)
+    corners = v[f]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    double_area = np.linalg.norm(normal, axis=1)
+    unit = normal / np.where(double_area > 0, double_area, 1.0)[:, None]
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        opposite = corners[:, (k + 2) % 3] - corners[:, (k + 1) % 3]
+        grad = np.cross(unit, opposite) / np.where(double_area > 0, double_area, np.inf)[:, None]  # (t, 3)
+        for c in range(3):
+            rows.append(3 * np.arange(t) + c)
+            cols.append(f[:, k])
+            vals.append(grad[:, c])
+    gradient = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(3 * t, len(v)))
+    # interior edges and their two triangles
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    owner = np.tile(np.arange(t), 3)
+    key = np.sort(edges, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, owner = key[order], owner[order]
+    same = (key[1:] == key[:-1]).all(axis=1)
+    first, second = owner[:-1][same], owner[1:][same]
+    e = len(first)
+    weight = np.sqrt((double_area[first] + double_area[second]) / 6.0)
+    mean_edge = float(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1).mean())
+    weight = weight * mean_edge / max(float(np.sqrt(double_area.mean() / 2.0)), 1e-300)
+    pick_rows = np.concatenate([3 * np.arange(e)[:, None] + np.arange(3)] * 2).ravel()
+    pick_cols = np.concatenate([3 * first[:, None] + np.arange(3), 3 * second[:, None] + np.arange(3)]).ravel()
+    pick_vals = np.concatenate([np.repeat(weight, 3), -np.repeat(weight, 3)])
+    pick = sp.csr_matrix((pick_vals, (pick_rows, pick_cols)), shape=(3 * e, 3 * t))
+    return (pick @ gradient).tocsr()
+
+
 def landmark_operator(triangles, landmark_triangles, landmark_barycentric, n_vertices: int):
     """(k, n) sparse: row k gives landmark k as barycentric combination of its triangle's corners."""
     import scipy.sparse as sp
@@ -288,7 +336,12 @@ class _LevelFit:
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
         # smoothness operator: rows of L (bending) or G (membrane, edge length); E_s = |op (x - rest)|^2
-        self.operator = uniform_laplacian(self.triangles, n) if options.smoothness == "bending" else g
+        if options.smoothness == "bending":
+            self.operator = uniform_laplacian(self.triangles, n)
+        elif options.smoothness == "gradient":
+            self.operator = gradient_jump_operator(level.neutral, self.triangles)
+        else:
+            self.operator = g
         self.smooth = (self.operator.T @ self.operator).tocsr()
         self.smooth_rest = self.smooth @ rest
         self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
@@ -366,7 +419,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
     iteration = first_iteration
     residual = 0.0
     for step in schedule:
-        b = step.stiffness * (options.bending_factor if options.smoothness == "bending" else 1.0)
+        b = step.stiffness * (options.bending_factor if options.smoothness in ("bending", "gradient") else 1.0)
         c = step.landmark_weight
         base = (b * fit.smooth + c * fit.landmarks_gram).tocsr()
         for _ in range(step.max_iterations):
