@@ -14,7 +14,8 @@ For every method and case, over the 55 source shapes:
 - ``p95``/``p99`` of |error| divided by the shape's largest true displacement (mapped);
 - ``blink`` the lid gap left by eyeBlink_L/R as a fraction of the neutral gap (conformed
             template; mean of both eyes);
-- times: per shape after the factorisation, and the mapping per million target vertices.
+- times: per shape after the factorisation, and the movement map's construction (whole
+  target; ``benchmarks/transfer.py --timing`` measures 55 shapes onto a 50k target).
 
 Correspondence is perfect (the true conformed template) unless ``--registration`` runs the real
 registration first (slower; what a user gets). Usage::
@@ -149,6 +150,34 @@ def conformed_of(case, template, registration: bool) -> tuple[np.ndarray, float]
     return result.dense, time.perf_counter() - started
 
 
+def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) -> int:
+    """Wall and CPU seconds of everything after registration, 55 shapes onto a 50k target."""
+    level = template.dense
+    case = gt.make_case(case_name, template)
+    mesh = case.mesh
+    mesh.vertex_normal_estimate, mesh.components, mesh.edges                 # the target's own, once
+    conformed = case.true_positions["dense"]
+    source = np.asarray(level.deviations, dtype=np.float64)
+    print(f"{case_name}: {mesh.n_vertices} target vertices, {len(source)} shapes; best of {repeats}")
+    print(f"{'method':14s} {'transfer s':>10s} {'mapping s':>10s} {'total s':>8s} {'cpu s':>7s} {'map s/Mv':>9s}")
+    for label in methods:
+        method, options = METHOD_VARIANTS[label]
+        best = None
+        for _ in range(repeats):
+            c0, w0 = time.process_time(), time.perf_counter()
+            deltas = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options).apply(source)
+            w1 = time.perf_counter()
+            movement = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
+                                         template_neutral=level.neutral, face_size=case.face_size)
+            movement.apply(deltas)
+            w2, c2 = time.perf_counter(), time.process_time()
+            run = (w1 - w0, w2 - w1, w2 - w0, c2 - c0)
+            best = run if best is None or run[2] < best[2] else best
+        print(f"{label:14s} {best[0]:10.3f} {best[1]:10.3f} {best[2]:8.3f} {best[3]:7.2f} "
+              f"{best[1] / mesh.n_vertices * 1e6:9.1f}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the quick subset of cases")
@@ -156,9 +185,13 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                         help=f"comma separated among {', '.join(METHOD_VARIANTS)}")
     parser.add_argument("--cases", default=None, help="comma separated case names (default all)")
+    parser.add_argument("--timing", action="store_true",
+                        help="only time 55 shapes transferred and mapped onto the 50k-vertex case (best of 3)")
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     template = load_template()
+    if args.timing:
+        return timing(template, methods)
     level = template.dense
     names = list(level.shape_names)
     source = np.asarray(level.deviations, dtype=np.float64)
@@ -166,7 +199,7 @@ def main(argv=None) -> int:
     case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
     rows = []
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
-          f"{'blink':>6s} {'ms/shape':>9s} {'map s/Mv':>9s}", flush=True)
+          f"{'blink':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}", flush=True)
     for case_name in case_names:
         case = gt.make_case(case_name, template)
         truth = Truth(case, template, source, ict)
@@ -188,10 +221,11 @@ def main(argv=None) -> int:
             row = {"case": case_name, "group": group_of(case_name), "method": label, "rel_tpl": rel_tpl.mean(),
                    "rel_map": rel_map.mean(), "p95": p95.mean(), "p99": p99.mean(), "p99_max": p99.max(),
                    "blink": blink, "per_shape": per_shape,
-                   "map_per_mv": map_seconds / case.mesh.n_vertices * 1e6, "registration_s": reg_seconds}
+                   "map_s": map_seconds, "vertices": case.mesh.n_vertices, "registration_s": reg_seconds}
             rows.append(row)
             print(f"{case_name:24s} {label:14s} {row['rel_tpl']:8.4f} {row['rel_map']:8.4f} {row['p95']:8.4f} "
-                  f"{row['p99']:8.4f} {blink:6.3f} {1000 * per_shape:9.2f} {row['map_per_mv']:9.2f}", flush=True)
+                  f"{row['p99']:8.4f} {blink:6.3f} {1000 * per_shape:9.2f} {map_seconds:7.2f} "
+                  f"{case.mesh.n_vertices:7d}", flush=True)
     print()
     print("summary (mean over the cases of each group; rel = relative error of the mapped target)")
     print(f"{'group':20s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p99 map':>8s} {'p99 worst':>9s} "

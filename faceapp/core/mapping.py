@@ -650,3 +650,44 @@ def mesh_movement_map(target, conformed, triangles, **kwargs) -> MovementMap:
                             unsigned_normals=normals is None, **kwargs)
     return movement_map(target.vertices, conformed, triangles, target_normals=target.vertex_normal_estimate,
                         target_components=target.components, target_edges=target.edges, **kwargs)
+
+
+def sample_texture(image, uv, wrap: bool = False) -> FloatArray:
+    """(m, c) float: bilinear samples of an image at texture coordinates (OBJ/glTF convention:
+    u to the right, v up from the image's bottom row).
+
+    image : (h, w) or (h, w, c) array (any dtype; returned as float in the image's units)
+    uv    : (m, 2) float; NaN rows give NaN
+    wrap  : repeat the image outside [0, 1] (else clamp to the border)
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ValueError(f"image must have shape (h, w) or (h, w, c), got {np.shape(image)}")
+    t = np.asarray(uv, dtype=np.float64)
+    if t.ndim != 2 or t.shape[1] != 2:
+        raise ValueError(f"uv must have shape (m, 2), got {t.shape}")
+    h, w = img.shape[:2]
+    bad = ~np.isfinite(t).all(axis=1)
+    t = np.where(bad[:, None], 0.0, t)
+    if wrap:
+        t = t - np.floor(t)
+    x = np.clip(t[:, 0], 0.0, 1.0) * (w - 1)
+    y = (1.0 - np.clip(t[:, 1], 0.0, 1.0)) * (h - 1)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    data = img.astype(np.float64)
+    out = (data[y0, x0] * (1 - fx) * (1 - fy) + data[y0, x1] * fx * (1 - fy)
+           + data[y1, x0] * (1 - fx) * fy + data[y1, x1] * fx * fy)
+    out[bad] = np.nan
+    return out
+
+
+def checkerboard(size: int = 512, squares: int = 16) -> np.ndarray:
+    """(size, size, 3) float in [0, 1]: a two-colour checkerboard texture (the paper's test picture)."""
+    k = (np.arange(size) * squares // size)
+    board = (k[:, None] + k[None, :]) % 2
+    light, dark = np.array([0.92, 0.92, 0.88]), np.array([0.15, 0.2, 0.45])
+    return np.where(board[:, :, None] == 1, light, dark)
