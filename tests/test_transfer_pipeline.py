@@ -159,6 +159,13 @@ def _originals(mesh, cut):
     return index
 
 
+def test_run_command_offers_the_transfer_methods():
+    from faceapp.cli.commands import run
+    from faceapp.core import transfer
+
+    assert run.METHODS == transfer.METHODS and run.DEFAULT_METHOD == transfer.DEFAULT_METHOD
+
+
 @pytest.mark.slow
 def test_faceapp_run_writes_shapes_and_the_report(tmp_path, template):
     from faceapp.cli.main import main

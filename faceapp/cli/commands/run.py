@@ -21,6 +21,10 @@ HELP = "register, transfer every shape and AU, map them onto the target and expo
 ORDER = 50
 
 EXPORTS = ("shapes", "glb", "frames", "video", "curves")
+#: faceapp.core.transfer.METHODS and DEFAULT_METHOD, repeated so that ``faceapp --help`` imports
+#: no numpy (tests/test_transfer_pipeline.py checks they agree)
+METHODS = ("copy", "paper", "localmap", "sumner")
+DEFAULT_METHOD = "localmap"
 
 
 def _export_list(text: str) -> list[str]:
@@ -34,8 +38,6 @@ def _export_list(text: str) -> list[str]:
 
 
 def configure(parser) -> None:
-    from faceapp.core.transfer import DEFAULT_METHOD, METHODS
-
     parser.add_argument("target", metavar="TARGET", help="mesh or point cloud file")
     parser.add_argument("--landmarks", "-l", required=True, metavar="LM.json",
                         help="the target's 44 landmarks (faceapp landmark file)")
