@@ -159,7 +159,7 @@ def test_options_are_validated():
     assert replace(options, smoothness="membrane").smoothness == "membrane"
 
 
-@pytest.mark.parametrize("smoothness", ["membrane", "edge_length"])
+@pytest.mark.parametrize("smoothness", ["membrane", "edge_length", "gradient"])
 def test_other_smoothness_terms_fit_too(case, template, smoothness):
     options = RegistrationOptions(smoothness=smoothness, dense=False)
     result = register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template, options)

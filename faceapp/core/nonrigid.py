@@ -347,6 +347,7 @@ class _LevelFit:
         self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
         self.landmarks_gram = (self.landmarks.T @ self.landmarks).tocsr()
         self.identity = sp.identity(n, format="csr")
+        self.landmark_scale = np.ones(self.landmarks.shape[0])
 
     def stiffened(self, vertices, factor: float) -> "_LevelFit":
         """A copy whose smoothness rows touching ``vertices`` (n,) bool weigh ``factor`` times more."""
@@ -359,6 +360,12 @@ class _LevelFit:
         other = copy.copy(self)
         other.smooth = (self.operator.T @ sp.diags(weights) @ self.operator).tocsr()
         other.smooth_rest = other.smooth @ self.rest
+        # landmarks inside the stiffened region pull less (a landmark dragging a fold open)
+        inside = (abs(self.landmarks) @ vertices.astype(np.float64)) > 0
+        scale = np.where(inside, 1.0 / factor, 1.0)
+        other.landmarks = (sp.diags(scale) @ self.landmarks).tocsr()
+        other.landmarks_gram = (other.landmarks.T @ other.landmarks).tocsr()
+        other.landmark_scale = scale
         return other
 
 
@@ -412,7 +419,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
     """
     max_distance = options.max_distance * face_size
     tolerance = options.convergence * face_size
-    landmark_rhs = fit.landmarks.T @ target_landmarks
+    landmark_rhs = fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks)
     factor = None
     factor_key = None
     factor_weights = None
@@ -468,8 +475,10 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
                              clock, target_curvature=None):
     """:func:`_fit_level`, then fold repair: while triangles are flipped (see
     :func:`faceapp.core.metrics.flipped_triangle_mask`), ignore the matches of their vertices and
-    1-ring, make the smoothness there 10 times stiffer (100, 1000 on later rounds) and rerun the
-    schedule's last step, at most ``options.fold_repairs`` times."""
+    two rings around, make the smoothness there 10 times stiffer (100, 1000 on later rounds) and
+    the landmarks there as much weaker, and rerun the schedule's last step, at most
+    ``options.fold_repairs`` times. (Measured: removes folds driven by matches, e.g. at the eye
+    corners of a noisy cloud; not all folds at the tight lip-corner roll of sculpted busts.)"""
     from faceapp.core.metrics import flipped_triangle_mask
 
     x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
@@ -485,7 +494,7 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
             adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()          # vertex-vertex (and self) adjacency
         bad = np.zeros(fit.n)
         bad[np.unique(fit.triangles[flipped])] = 1.0
-        no_data |= (adjacency @ bad) > 0
+        no_data |= (adjacency @ (adjacency @ bad)) > 0                # the triangles' vertices and 2 rings
         repair_round += 1
         x, iterations, residual = yield from _fit_level(fit.stiffened(no_data, 10.0 ** repair_round), x, index,
                                                         target_landmarks, schedule[-1:], stage,
