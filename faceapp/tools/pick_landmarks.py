@@ -205,7 +205,8 @@ def draw_grid(image, step: int = 50, tick: int = 10):
 
 
 def render_pick_view(mesh: Mesh, view, landmarks: LandmarkSet, title: str = "", labels: str = "index",
-                     edges: bool = False, vertex_ids: bool = False, steps: float = 0.0, shading: str = "plain"):
+                     edges: bool = False, vertex_ids: bool = False, steps: float = 0.0, shading: str = "plain",
+                     light=None):
     """The rendering of ``view`` with the grid and the placed landmarks, as a PIL image
     (optionally the mesh edges and vertex indices too; depth steps over ``steps`` world units in cyan)."""
     from PIL import Image
@@ -218,7 +219,8 @@ def render_pick_view(mesh: Mesh, view, landmarks: LandmarkSet, title: str = "", 
         # smooth over about one triangle so that facets do not show as relief
         e = mesh.edges
         spacing = float(np.median(np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1))) if len(e) else 0.0
-        image = relief_image(depth, view.pixel_size, smooth=float(np.clip(0.35 * spacing / view.pixel_size, 1.5, 15.0)))
+        image = relief_image(depth, view.pixel_size, smooth=float(np.clip(0.35 * spacing / view.pixel_size, 1.5, 15.0)),
+                             **({} if light is None else {"light": light}))
     picture = Image.fromarray(image)
     if edges or vertex_ids:
         draw_edges(picture, view, depth, mesh.vertices, mesh.edges, 3 * view.pixel_size, vertex_ids=vertex_ids)
@@ -260,6 +262,7 @@ def main(argv=None) -> int:
                         help="mark depth steps larger than this fraction of the face size in cyan (0: off; default 0.01)")
     parser.add_argument("--shading", choices=("plain", "relief"), default="plain",
                         help="relief: raking light and curvature from the depth buffer (shows lip borders, lid margins)")
+    parser.add_argument("--light", help="relief light direction in camera terms x,y,z (x right, y up, z to the viewer)")
     parser.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
                         help="set a top-level extra of the landmark file (e.g. placed_by=hand-checked)")
     args = parser.parse_intermixed_args(argv)
@@ -310,7 +313,7 @@ def main(argv=None) -> int:
                                            None if len(landmarks) >= 3 else "+z").size
         picture = render_pick_view(mesh, view, landmarks, title, labels=args.labels, edges=args.edges,
                                    vertex_ids=args.vertex_ids, steps=step,
-                                   shading=args.shading)
+                                   shading=args.shading, light=None if args.light is None else parse_vector(args.light))
         save_png(picture, image_path, colors=224)
         camera_path = image_path.with_suffix(".camera.json")
         atomic_write_text(camera_path, json.dumps(view_to_dict(view), indent=1) + "\n")
