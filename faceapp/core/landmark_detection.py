@@ -374,8 +374,8 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
 
 
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
-                 min_quality: float = 0.3, try_quality: float = 0.1, good_enough: float = 0.6, max_turn_degrees: float = 50.0,
-                 max_jump: float = 0.08, max_views: int = 60,
+                 min_quality: float = 0.3, try_quality: float = 0.1, good_enough: float = 0.6,
+                 max_turn_degrees: float = 50.0, max_jump: float = 0.12, max_views: int = 60,
                  jitter_degrees: float = 10.0, jitter_views: int = 2,
                  search_size: int | None = None) -> DetectionResult:
     """Find the most frontal confident face view of a target and read the detector's points off it.
@@ -518,7 +518,7 @@ def _turn_view(view: OrthoView, axis, angle: float) -> OrthoView:
 
 
 def refine_estimate(observer: Observer, estimate: ViewEstimate, surface, canonical, size: int, *,
-                    max_turn_degrees: float = 50.0, max_jump: float = 0.08):
+                    max_turn_degrees: float = 50.0, max_jump: float = 0.12):
     """Re-observe a detection along its own face normal, zoomed onto the face.
 
     Returns (kept estimate, the search estimate if the refined one was kept else None,
