@@ -65,6 +65,8 @@ def test_gui_without_a_display_fails_with_a_reason():
 @pytest.mark.slow
 def test_headless_demo_runs_the_whole_job(tmp_path):
     """`faceapp demo --headless` (with a display present: the flag alone keeps the GUI shut)."""
+    from tests.tools.gltf_validator import assert_valid_gltf
+
     out = tmp_path / "demo out"
     result = faceapp("demo", "--headless", "--out", str(out), timeout=600)
     assert result.returncode == 0, result.stderr
@@ -72,7 +74,8 @@ def test_headless_demo_runs_the_whole_job(tmp_path):
     assert result.stdout.strip() == str(report_path)
     report = json.loads(report_path.read_text())
     assert report["format"] == "faceapp-demo-report" and report["version"] == 1
-    assert [stage["name"] for stage in report["stages"]][:4] == ["template", "target", "landmarks", "register"]
+    assert [stage["name"] for stage in report["stages"]][:6] == \
+        ["template", "target", "landmarks", "register", "transfer", "export"]
     assert report["template"]["landmarks"] == 44
     target = report["target"]
     assert (target["file"], target["kind"], target["vertices"], target["faces"]) == \
@@ -81,10 +84,13 @@ def test_headless_demo_runs_the_whole_job(tmp_path):
     assert report["landmarks"]["count"] == 44
     assert report["registration"]["status"] == "ok", report["registration"]
     assert report["registration"]["fit_error"]["p95"] < 0.05  # fraction of the face size
+    assert report["transfer"]["shape_count"] >= 55 + 29
     for name, relative in report["outputs"].items():
         for path in [relative] if isinstance(relative, str) else relative:
             assert (out / path).exists(), f"{name}: {path} is missing"
     assert (out / "registration" / "conformed.ply").is_file()
+    assert (out / "shapes" / "jawOpen.ply").is_file() and (out / "shapes" / "AU12.ply").is_file()
+    assert_valid_gltf(out / report["outputs"]["glb"][0])
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
 
 

@@ -4,8 +4,8 @@
 pipeline function, reads what earlier stages left in ``run.results``, writes its files into
 ``run.out_dir`` and adds its section to ``run.report``. The report is written last,
 atomically, as ``report.json``. Stages today: template, target, landmarks (automatic
-proposal), register (``registration/``); later parts append theirs (transfer, exports) to
-:data:`DEMO_STAGES`.
+proposal), register, transfer (every shape and AU, ``shapes/``), export (the emotion clips
+as ``face.glb``); later parts append theirs to :data:`DEMO_STAGES`.
 """
 
 from __future__ import annotations
@@ -92,6 +92,41 @@ def register_stage(run: DemoRun) -> None:
     run.report["outputs"]["registration"] = f"{REGISTRATION_FOLDER}/"
 
 
+def transfer_stage(run: DemoRun) -> None:
+    """Transfer every source shape and AU onto the target (``shapes/<name>.ply``).
+
+    A scan's lips and lids are usually one fused surface (the demo bust's are): they are cut
+    open along the fitted template's lip and lid lines first, so the mouth and eyes can open
+    (``faceapp run --cut-openings``).
+    """
+    from faceapp.pipeline.transfer import cut_openings, transfer_to_target, write_shapes
+
+    template = run.results["template"]
+    result = run.results["registration"].result
+    target, cut = cut_openings(run.results["target"].mesh, result.dense, template, face_size=result.face_size)
+    transfer = transfer_to_target(target, result.dense, template, face_size=result.face_size)
+    write_shapes(run.out_dir, target, transfer)
+    run.results["animated_target"] = target
+    run.results["transfer"] = transfer
+    run.report["transfer"] = dict(transfer.report(), cut_openings=cut)
+    run.report["quality"] = transfer.quality
+    run.report["outputs"]["shapes"] = "shapes/"
+
+
+def export_stage(run: DemoRun) -> None:
+    """Animate the shipped emotion clips on the target and write them as one glb."""
+    from faceapp.io.emotions import load_emotions
+    from faceapp.pipeline.export import export_animation
+
+    transfer = run.results["transfer"]
+    clips = load_emotions(known_keys=set(transfer.names))
+    result = export_animation(run.results["animated_target"], transfer.names, transfer.target_deltas, clips,
+                              run.out_dir, formats=("glb",))
+    run.report["export"] = {"clips": sorted(clips)}
+    run.report["outputs"].update({fmt: [str(path.relative_to(run.out_dir)) for path in paths]
+                                  for fmt, paths in result.files.items()})
+
+
 DemoStage = Callable[[DemoRun], None]
 
 # (name, stage) in run order; later parts append theirs.
@@ -100,6 +135,8 @@ DEMO_STAGES: list[tuple[str, DemoStage]] = [
     ("target", target_stage),
     ("landmarks", landmarks_stage),
     ("register", register_stage),
+    ("transfer", transfer_stage),
+    ("export", export_stage),
 ]
 
 
