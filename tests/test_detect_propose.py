@@ -96,7 +96,6 @@ def test_landmarks_lie_on_the_surface(new_identity):
     assert surface.distances(proposal.detection.positions).max() < 1e-6 * size
 
 
-@pytest.mark.slow
 def test_point_cloud_of_a_face(new_identity, template):
     """A noisy point cloud of the head (no faces at all): splat rendering, snapping to points."""
     from faceapp.pipeline.propose import propose_landmarks
