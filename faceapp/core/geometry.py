@@ -36,9 +36,10 @@ def vertex_normals(vertices, triangles) -> FloatArray:
     """
     v = as_points(vertices, "vertices")
     weighted = triangle_normals(v, triangles, unit=False)
-    normals = np.zeros_like(v)
-    for corner in range(3):
-        np.add.at(normals, np.asarray(triangles)[:, corner], weighted)
+    corners = np.asarray(triangles, dtype=np.int64).reshape(-1)
+    per_corner = np.repeat(weighted, 3, axis=0)
+    normals = np.stack([np.bincount(corners, weights=per_corner[:, axis], minlength=len(v))
+                        for axis in range(3)], axis=1)
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return normals / np.where(length > 0, length, 1.0)
 
