@@ -93,6 +93,11 @@ class RegistrationOptions:
     dense              : fit the dense level after the coarse one (False: coarse only)
     curvature_filter   : also drop matches whose Gaussian curvature disagrees (the paper's
                          "most resembling point"; measured neutral or worse, off by default)
+    similarity_membrane: weight (times the step's stiffness) of a membrane term pulling the
+                         template's local size and shape toward the *similarity* placement.
+                         Measured at 0.03: p95 on faces of normal proportions 1.9-3.4% -> 1.0-2.7%,
+                         but on faces stretched 30% 2.4-2.8% -> 4.2-6.0%, so off by default
+                         (stylised characters differ in proportions); use it for real people
     fold_repairs       : after a level, while triangles are flipped, drop the matches around them
                          and rerun its last schedule step (at most this many times)
     workers            : threads for closest-point queries (-1: all cores)
@@ -118,6 +123,7 @@ class RegistrationOptions:
     dense: bool = True
     curvature_filter: bool = False
     fold_repairs: int = 2
+    similarity_membrane: float = 0.0
     workers: int = 1
 
     def __post_init__(self):
@@ -324,7 +330,7 @@ class _Factor:
 class _LevelFit:
     """The sparse pieces of one template level, built once per registration."""
 
-    def __init__(self, level, rest: FloatArray, options: RegistrationOptions):
+    def __init__(self, level, rest: FloatArray, options: RegistrationOptions, similar: FloatArray | None = None):
         import scipy.sparse as sp
 
         self.level = level
@@ -344,6 +350,9 @@ class _LevelFit:
             self.operator = g
         self.smooth = (self.operator.T @ self.operator).tocsr()
         self.smooth_rest = self.smooth @ rest
+        # membrane toward the similarly placed template (local size and shape kept from the rigid stage)
+        self.membrane = (g.T @ g).tocsr()
+        self.membrane_rest = self.membrane @ (rest if similar is None else similar)
         self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
         self.landmarks_gram = (self.landmarks.T @ self.landmarks).tocsr()
         self.identity = sp.identity(n, format="csr")
@@ -428,7 +437,8 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
     for step in schedule:
         b = step.stiffness * (options.bending_factor if options.smoothness in ("bending", "gradient") else 1.0)
         c = step.landmark_weight
-        base = (b * fit.smooth + c * fit.landmarks_gram).tocsr()
+        m = step.stiffness * options.similarity_membrane
+        base = (b * fit.smooth + c * fit.landmarks_gram + m * fit.membrane).tocsr()
         for _ in range(step.max_iterations):
             normals = vertex_normals(x, fit.triangles)
             matches = index.closest(x, options.workers)
@@ -448,11 +458,11 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
                 smooth_rhs = fit.g.T @ (fit.rest_lengths[:, None] * direction)
             else:
                 smooth_rhs = fit.smooth_rest
-            rhs = w[:, None] * projected + b * smooth_rhs + c * landmark_rhs
+            rhs = w[:, None] * projected + b * smooth_rhs + c * landmark_rhs + m * fit.membrane_rest
             import scipy.sparse as sp
 
             matrix = base + sp.diags(w + 1e-9 * (1.0 + b))
-            key = (b, c)
+            key = (b, c, m)
             changed = (np.count_nonzero(w != factor_weights) / fit.n) if factor_weights is not None else 1.0
             if factor is None or key != factor_key or changed > options.refactor_fraction:
                 factor, factor_key, factor_weights = _Factor(matrix), key, w
@@ -590,7 +600,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     if options.curvature_filter and not index.is_points:
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
     coarse_rest = affine.apply(coarse_neutral)
-    coarse_fit = _LevelFit(coarse, coarse_rest, options)
+    coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral))
     x_coarse, iterations["coarse"], residual = yield from _fit_level_without_folds(
         coarse_fit, coarse_rest.copy(), index, landmarks, options.coarse_schedule, "coarse", options, face_size,
         clock, target_curvature)
@@ -601,7 +611,8 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     dense_rest = affine.apply(np.asarray(dense.neutral, dtype=np.float64))
     x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
     if options.dense and options.dense_schedule:
-        dense_fit = _LevelFit(dense, dense_rest, options)
+        dense_fit = _LevelFit(dense, dense_rest, options,
+                              similarity.apply(np.asarray(dense.neutral, dtype=np.float64)))
         x_dense, iterations["dense"], residual = yield from _fit_level_without_folds(
             dense_fit, x_dense, index, landmarks, options.dense_schedule, "dense", options, face_size, clock,
             target_curvature)
