@@ -184,3 +184,28 @@ def test_faceapp_run_writes_shapes_and_the_report(tmp_path, template):
     assert report["timings_s"]["transfer"] > 0 and report["timings_s"]["mapping"] > 0
     assert "openings" in report["quality"] and "flipped_triangles" in report["quality"]
     assert report["registration"]["status"] == "ok"
+
+
+def test_blinks_close_eyes_more_open_than_the_source(template, face_size):
+    # the left eye opened wider (its lids moved apart by a smooth local stretch): the source's
+    # blink no longer reaches; the closure correction makes it close (the right eye needs less:
+    # the template's own blink leaves about 12% there)
+    level = template.dense
+    v = np.asarray(level.neutral, dtype=np.float64)
+    centre = v[np.asarray(level.openings["eye_L"])].mean(axis=0)
+    weight = np.exp(-np.sum((v - centre) ** 2, axis=1) / (2 * 1.3 ** 2))
+    wide = v.copy()
+    wide[:, 1] += 0.45 * weight * (v[:, 1] - centre[1])
+    target = Mesh.from_triangles(wide, level.triangles)
+    plain = transfer_to_target(target, wide, template, face_size=face_size, close_lids=False)
+    closed = transfer_to_target(target, wide, template, face_size=face_size)
+    assert plain.quality["openings"]["eye_L"]["eyeBlink_L"]["remaining"] > 0.15
+    assert closed.quality["openings"]["eye_L"]["eyeBlink_L"]["remaining"] <= 0.05
+    assert closed.quality["lid_closure"]["eye_L"]["scale"] > 1.1
+    assert closed.quality["lid_closure"]["eye_L"]["scale"] > closed.quality["lid_closure"]["eye_R"]["scale"]
+    assert closed.quality["openings"]["eye_R"]["eyeBlink_R"]["remaining"] <= 0.05
+    # the AUs of the blink follow; other shapes do not change
+    assert np.abs(closed.delta("AU45L") - closed.delta("eyeBlink_L")).max() < 1e-5
+    assert np.abs(closed.delta("jawOpen") - plain.delta("jawOpen")).max() == 0
+    flips = closed.quality["flipped_triangles"]["on_face_per_shape"].get("eyeBlink_L", 0)
+    assert flips <= plain.quality["flipped_triangles"]["on_face_per_shape"].get("eyeBlink_L", 0) + 5

@@ -118,12 +118,23 @@ def asymmetry(deviation, mirrored_deviation, pairs, mirror) -> float:
 
 def opening_gap(vertices, triangles, upper_triangles, lower_triangles, corners, columns: int = 24,
                 central: float = 0.6, reference=None) -> float:
-    """The visible gap between the two sides of an opening (lips or lids), seen from the front.
+    """The visible gap between the two sides of an opening (lips or lids), seen from the front:
+    the median over the central slices of :func:`opening_gap_profile` (0 when they touch)."""
+    _, gaps = opening_gap_profile(vertices, triangles, upper_triangles, lower_triangles, corners, columns,
+                                  central, reference)
+    gaps = gaps[np.isfinite(gaps)]
+    return float(np.median(gaps)) if len(gaps) else float("nan")
+
+
+def opening_gap_profile(vertices, triangles, upper_triangles, lower_triangles, corners, columns: int = 24,
+                        central: float = 0.6, reference=None) -> tuple[FloatArray, FloatArray]:
+    """The visible gap between the two sides of an opening, slice by slice along it.
 
     The corner-to-corner line is cut into ``columns`` slices; in each slice of the central
     ``central`` fraction, the gap is the height (across the opening, in the plane facing
     forward) from the highest point of the lower side to the lowest point of the upper side,
-    0 when they touch or overlap. Returns the median over the slices.
+    0 when they touch or overlap (NaN for a slice without both sides).
+    returns : ((c,) float slice centres as fractions of the corner-to-corner width, (c,) float gaps)
     vertices        : (n, 3) float
     triangles       : (t, 3) int
     upper_triangles : (a,) int triangles of the upper lip/lid (near the opening)
@@ -142,8 +153,10 @@ def opening_gap(vertices, triangles, upper_triangles, lower_triangles, corners, 
     a, b = r[int(corners[0])], r[int(corners[1])]
     axis = b - a
     width = float(np.linalg.norm(axis))
+    edges = np.linspace(0.5 - central / 2, 0.5 + central / 2, columns + 1)
+    centres = 0.5 * (edges[:-1] + edges[1:])
     if width == 0 or len(upper_t) == 0 or len(lower_t) == 0:
-        return float("nan")
+        return centres, np.full(columns, np.nan)
     axis /= width
     forward = triangle_normals(r, np.concatenate([upper_t, lower_t]), unit=False).sum(axis=0)
     forward -= (forward @ axis) * axis
@@ -160,11 +173,10 @@ def opening_gap(vertices, triangles, upper_triangles, lower_triangles, corners, 
     points_low = np.vstack([surface_samples(v, lower_t, count=256 * len(lower_t))[0], v[lower]])
     along_up, along_low = (points_up - a) @ axis / width, (points_low - a) @ axis / width
     height_up, height_low = (points_up - a) @ up, (points_low - a) @ up
-    edges = np.linspace(0.5 - central / 2, 0.5 + central / 2, columns + 1)
-    gaps = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    gaps = np.full(columns, np.nan)
+    for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         u = (along_up >= lo) & (along_up < hi)
         w = (along_low >= lo) & (along_low < hi)
         if u.any() and w.any():
-            gaps.append(max(0.0, float(height_up[u].min() - height_low[w].max())))
-    return float(np.median(gaps)) if gaps else float("nan")
+            gaps[k] = max(0.0, float(height_up[u].min() - height_low[w].max()))
+    return centres, gaps

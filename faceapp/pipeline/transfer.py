@@ -84,8 +84,8 @@ def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[t
 
 
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
-                       options=None, mapping_options=None, aus: bool = True,
-                       quality: bool = True) -> TargetTransfer:
+                       options=None, mapping_options=None, aus: bool = True, quality: bool = True,
+                       close_lids: bool = True) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
 
     target      : the user's target mesh or point cloud (its own topology and order)
@@ -93,6 +93,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     template    : faceapp.io.template.Template
     face_size   : the target's face size (landmark bounding-box diagonal)
     method      : a :data:`faceapp.core.transfer.METHODS` name (default: the benchmark's choice)
+    close_lids  : make each blink close its eye on this face (:func:`lid_closure`)
     """
     from faceapp.core.mapping import mesh_movement_map
     from faceapp.core.transfer import DEFAULT_METHOD, prepare_transfer
@@ -104,6 +105,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     t0 = time.perf_counter()
     transfer = prepare_transfer(method, lvl.neutral, conformed, lvl.triangles, lvl.rim, options)
     template_deltas = transfer.apply(source)
+    closure = lid_closure(template_deltas, names, conformed, template, face_size) if close_lids else {}
     t1 = time.perf_counter()
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral,
@@ -116,7 +118,84 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
         report = quality_report(target, conformed, template, result, face_size)
         result.quality.update(report)
         result.timings_s["quality"] = time.perf_counter() - t2
+    if closure:
+        result.quality["lid_closure"] = closure
     return result
+
+
+#: the blink of each eye, and how far (fraction of the eye's width) its closure correction reaches
+EYE_BLINKS = (("eye_L", "eyeBlink_L"), ("eye_R", "eyeBlink_R"))
+CLOSURE_REACH = 0.6
+#: the closure correction scales a blink by at most this much, in at most this many rounds
+CLOSURE_MAX = 2.0
+CLOSURE_ROUNDS = 3
+
+
+def lid_closure(template_deltas, names, conformed, template, face_size: float) -> dict:
+    """Make every blink close its eye on the conformed template; changes ``template_deltas`` in place.
+
+    A transferred blink moves the lids by the source's amount (scaled by the local map), which
+    leaves a gap on eyes more open than the source's (or on faces whose proportions the source
+    model's own blink does not close). Where the blink leaves more than 5% of the neutral lid
+    gap, its deviation is scaled slice by slice along the eye by ``k = gap / (gap - remaining
+    gap)`` (the motion that just closes that slice, 1 where it already closes, at most
+    :data:`CLOSURE_MAX`, interpolated along the eye down to 1 at the corners), fading smoothly
+    (smoothstep) to no change at :data:`CLOSURE_REACH` eye widths from the lid line; every AU
+    holding that blink gets the same change, weighted as in the AU.
+    Returns {eye: {"scale" (the largest), "remaining_before"}}.
+    """
+    from faceapp.core import quality
+    from faceapp.core.mapping import smoothstep_falloff
+
+    lvl = template.level(LEVEL)
+    index = {n: i for i, n in enumerate(names)}
+    sets = _opening_sets(conformed, template)
+    out = {}
+    for eye, blink in EYE_BLINKS:
+        if blink not in index or eye not in sets:
+            continue
+        upper, lower, corners = sets[eye]
+        gap = quality.opening_gap(conformed, lvl.triangles, upper, lower, corners)
+        if not np.isfinite(gap) or gap <= OPEN_GAP * face_size:
+            continue
+        d = template_deltas[index[blink]].copy()
+        centres, before = quality.opening_gap_profile(conformed, lvl.triangles, upper, lower, corners, central=0.8)
+        start, end = conformed[corners[0]], conformed[corners[1]]
+        width = float(np.linalg.norm(end - start))
+        along = (conformed - start) @ ((end - start) / width) / width
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(conformed[np.asarray(lvl.openings[eye])]).query(conformed, k=1)
+        weight = smoothstep_falloff(distance, 0.0, CLOSURE_REACH * width)
+        first = None
+        factor = np.ones(len(conformed))
+        for _ in range(CLOSURE_ROUNDS):
+            blinked = conformed + factor[:, None] * d
+            left = quality.opening_gap(blinked, lvl.triangles, upper, lower, corners, reference=conformed)
+            first = left if first is None else first
+            if not np.isfinite(left) or left <= 0.05 * gap:
+                break
+            _, after = quality.opening_gap_profile(blinked, lvl.triangles, upper, lower, corners, central=0.8,
+                                                   reference=conformed)
+            # per slice along the eye: the scale that just closes it (1 where it already does)
+            ok = np.isfinite(before) & np.isfinite(after) & (before > 0.05 * gap)
+            need = np.ones_like(centres)
+            need[ok] = np.clip(before[ok] / np.maximum(before[ok] - after[ok], 1e-12 * gap), 1.0, CLOSURE_MAX)
+            need = np.convolve(np.pad(need, 2, mode="edge"), np.ones(5) / 5, mode="valid")  # no steps
+            at = np.interp(along, np.concatenate([[0.0], centres, [1.0]]), np.concatenate([[1.0], need, [1.0]]))
+            factor = np.minimum(factor * (1.0 + (at - 1.0) * weight), CLOSURE_MAX)
+        change = (factor - 1.0)[:, None] * d
+        scale = float(factor.max())
+        for name, row in index.items():
+            if name == blink:
+                template_deltas[row] += change
+            elif name in {e.key for e in template.aus}:
+                w = template.au(name).shapes.get(blink, 0.0)
+                if w:
+                    template_deltas[row] += w * change
+        left = first
+        out[eye] = {"scale": scale, "remaining_before": float(left / gap)}
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
