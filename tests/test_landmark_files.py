@@ -222,3 +222,33 @@ def test_landmark_sheet_renders_a_checkable_picture(tmp_path, target_file):
     flat = image.reshape(-1, 3)
     for color in REGION_COLORS.values():
         assert (np.abs(flat - color).max(axis=1) < 30).sum() > 20, color
+
+
+def test_landmark_sheet_draws_a_registration_over_the_target(tmp_path, template):
+    """``--fit DIR`` draws the conformed template and the landmark residuals: here the target is
+    the template's own coarse neutral, fitted by itself, with the template's landmarks."""
+    from PIL import Image
+
+    from faceapp.io.landmarks import write_landmarks
+    from faceapp.io.meshes import save_mesh
+    from faceapp.tools.landmark_sheet import load_fit_overlay, main
+
+    coarse = template.coarse
+    target = load_mesh(template.neutral_mesh_paths["coarse"]).mesh
+    fit_dir = tmp_path / "fit"
+    fit_dir.mkdir()
+    save_mesh(target, fit_dir / "conformed_coarse.ply")
+    overlay = load_fit_overlay(fit_dir)
+    np.testing.assert_allclose(overlay.landmarks, coarse.landmark_positions(), atol=1e-6)
+    lm = tmp_path / "lm.json"
+    write_landmarks(lm, LandmarkSet(template.landmark_names, coarse.landmark_positions()))
+    plain, fitted = tmp_path / "plain.png", tmp_path / "fitted.png"
+    assert main([str(template.neutral_mesh_paths["coarse"]), str(lm), "--out", str(plain), "--panel", "200"]) == 0
+    assert main([str(template.neutral_mesh_paths["coarse"]), str(lm), "--out", str(fitted), "--panel", "200",
+                 "--fit", str(fit_dir)]) == 0
+
+    def bluish(path):
+        rgb = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        return int(((rgb[..., 2] - rgb[..., 0]) > 40).sum())
+
+    assert bluish(fitted) > bluish(plain) + 2000

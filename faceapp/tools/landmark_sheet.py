@@ -62,19 +62,19 @@ def landmark_region(name: str) -> str:
 
 # ---------------------------------------------------------------------------- inputs
 def resolve_target(target: str) -> Path:
-    """A mesh path from a path or the name of a shared target folder (``nefertiti``)."""
+    """A mesh path from a path, a folder holding one mesh, or the name of a shared target
+    folder (``nefertiti``)."""
     import faceapp
 
     path = Path(target)
     if path.exists() and not path.is_dir():
         return path
-    folder = path if path.is_dir() else faceapp.shared_data_dir() / "targets" / target
-    if folder.is_dir():
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
-        if len(files) == 1:
-            return files[0]
-        raise SystemExit(f"{folder}: expected one mesh file, found {[p.name for p in files]}")
-    raise SystemExit(f"{target}: no such file or shared target")
+    for folder in (path, faceapp.shared_data_dir() / "targets" / target):
+        if folder.is_dir():
+            files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+            if len(files) == 1:
+                return files[0]
+    raise SystemExit(f"{target}: no such file, folder with one mesh, or shared target")
 
 
 def load_target_mesh(target: str) -> tuple[Path, Mesh]:
@@ -379,9 +379,65 @@ def close_up_window(frame: FaceFrame, points: np.ndarray) -> tuple[np.ndarray, f
     return center, 1.35 * extent
 
 
+@dataclass(frozen=True)
+class FitOverlay:
+    """A registration result drawn over the target: the conformed coarse template.
+
+    vertices  : (n, 3) float conformed coarse template (target frame)
+    edges     : (e, 2) int   its edges
+    landmarks : (44, 3) float the template's landmarks on it (template order)
+    """
+
+    vertices: np.ndarray
+    edges: np.ndarray
+    landmarks: np.ndarray
+
+
+def load_fit_overlay(folder) -> FitOverlay:
+    """The overlay of a ``faceapp register`` output folder (its ``conformed_coarse.ply``)."""
+    from faceapp.io.meshes import load_mesh
+    from faceapp.io.template import load_template
+
+    conformed = load_mesh(Path(folder) / "conformed_coarse.ply").mesh
+    coarse = load_template().coarse
+    if conformed.n_vertices != coarse.n_vertices:
+        raise ValueError(f"{folder}: conformed_coarse.ply has {conformed.n_vertices} vertices, "
+                         f"the coarse template {coarse.n_vertices}")
+    return FitOverlay(conformed.vertices, conformed.edges, coarse.landmark_positions(conformed.vertices))
+
+
+def draw_fit(image, view, depth, fit: FitOverlay, names, points, tolerance: float):
+    """The conformed template's edges (blue) and, for each landmark, a line from the template's
+    landmark on the fit (white cross) to the file's landmark: long lines are landmarks the fit
+    could not reach (misplaced, or beyond what the template can take)."""
+    from PIL import Image, ImageDraw
+
+    projected = view.project(fit.vertices)
+    mid = 0.5 * (fit.vertices[fit.edges[:, 0]] + fit.vertices[fit.edges[:, 1]])
+    shown = visible_mask(view, depth, mid, tolerance)
+    overlay = Image.new("RGBA", image.size, (0, 0, 0, 0))
+    draw = ImageDraw.Draw(overlay)
+    for (a, b), visible in zip(fit.edges, shown):
+        if visible:
+            draw.line([tuple(projected[a, :2]), tuple(projected[b, :2])], fill=(60, 120, 255, 120), width=1)
+    template_names, _ = template_landmarks()
+    lookup = {n: i for i, n in enumerate(template_names)}
+    for name, point in zip(names, points):
+        if name not in lookup:
+            continue
+        q = fit.landmarks[lookup[name]]
+        (x0, y0, _), (x1, y1, _) = view.project(np.stack([q, point]))
+        if visible_mask(view, depth, q[None], tolerance)[0]:
+            draw.line([(x0, y0), (x1, y1)], fill=(255, 255, 255, 230), width=1)
+            draw.line([(x0 - 3, y0), (x0 + 3, y0)], fill=(255, 255, 255, 255), width=1)
+            draw.line([(x0, y0 - 3), (x0, y0 + 3)], fill=(255, 255, 255, 255), width=1)
+    image.paste(Image.alpha_composite(image.convert("RGBA"), overlay).convert("RGB"))
+
+
 def render_sheet(mesh: Mesh, landmarks: LandmarkSet, title: str = "", view: str | None = None,
-                 panel: int = 360):
-    """The check sheet as a PIL image: 4 whole-face views, 4 close-ups and a legend."""
+                 panel: int = 360, fit: FitOverlay | None = None):
+    """The check sheet as a PIL image: 4 whole-face views, 4 close-ups and a legend (with
+    ``fit``, the registration drawn over every view)."""
     from PIL import Image, ImageDraw
 
     from faceapp.io.render_views import ViewRenderer
@@ -399,6 +455,8 @@ def render_sheet(mesh: Mesh, landmarks: LandmarkSet, title: str = "", view: str 
             v = view_for(mesh.vertices, frame.center, out, frame.up, 1.7 * frame.size, panel)
             image, depth = renderer.render(v)
             tile = Image.fromarray(image)
+            if fit is not None:
+                draw_fit(tile, v, depth, fit, names, points, tolerance + v.pixel_size)
             draw_landmarks(tile, v, depth, names, points, tolerance + v.pixel_size, radius=3.5,
                            label_size=11, index_of=index_of)
             caption(tile, label)
@@ -417,6 +475,8 @@ def render_sheet(mesh: Mesh, landmarks: LandmarkSet, title: str = "", view: str 
             if mesh.n_vertices <= LOW_POLY:  # a low-poly target's edges show where its features are
                 draw_edges(tile, v, depth, mesh.vertices, mesh.edges, tolerance + v.pixel_size, min_pixels=8.0)
             draw_depth_steps(tile, depth, 0.01 * frame.size + 2 * v.pixel_size)
+            if fit is not None:
+                draw_fit(tile, v, depth, fit, names, points, tolerance + v.pixel_size)
             draw_landmarks(tile, v, depth, names, points, tolerance + v.pixel_size, radius=5.0,
                            label_size=14, index_of=index_of)
             caption(tile, label)
@@ -463,6 +523,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="the PNG to write")
     parser.add_argument("--view", help="direction out of the face, optionally /up: +z, -y/+z, 0,0.2,1/0,1,0")
     parser.add_argument("--panel", type=int, default=360, help="pixels per view (default 360)")
+    parser.add_argument("--fit", metavar="DIR", help="a `faceapp register` output folder: draw the conformed "
+                                                     "template and each landmark's fit residual over the views")
     args = parser.parse_args(argv)
     from faceapp.errors import FaceappError
     from faceapp.io.landmarks import read_landmarks
@@ -471,7 +533,10 @@ def main(argv=None) -> int:
         path, mesh = load_target_mesh(args.target)
         landmarks = read_landmarks(args.landmarks)
         title = f"{path.name}  ({mesh.n_vertices} vertices)  -  {Path(args.landmarks).name}: {len(landmarks)} landmarks"
-        sheet = render_sheet(mesh, landmarks, title=title, view=args.view, panel=args.panel)
+        fit = load_fit_overlay(args.fit) if args.fit else None
+        if fit is not None:
+            title += f"  -  fit: {Path(args.fit).name} (blue: conformed template, white: template landmark -> file landmark)"
+        sheet = render_sheet(mesh, landmarks, title=title, view=args.view, panel=args.panel, fit=fit)
     except (FaceappError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
