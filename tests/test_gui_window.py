@@ -15,8 +15,8 @@ pytestmark = pytest.mark.gui
 
 
 @pytest.fixture
-def window(qtbot):
-    win = MainWindow()
+def window(qtbot, tmp_path):
+    win = MainWindow(recovery_dir=tmp_path / "recovery")
     qtbot.addWidget(win)
     win.show()
     qtbot.waitExposed(win)
@@ -71,7 +71,7 @@ class MessageBoxCloser:
 
 
 def test_window_shows_the_template_face(window):
-    mesh = window.template
+    mesh = window.template_mesh
     assert mesh is not None and mesh.n_vertices > 1000
     assert window.viewport.actors.get("template") is not None
     image = viewport_image(window)
@@ -85,14 +85,29 @@ def test_window_shows_the_template_face(window):
 
 def test_menus_and_steps(window):
     titles = [action.text() for action in window.menuBar().actions()]
-    assert titles == ["&File", "&View", "&Help"]
+    assert titles == ["&File", "&Edit", "&View", "F&it", "&Animation", "&Help"]
     assert window.reset_camera_action.shortcut().toString() == "F"
+    shortcuts = {a.shortcut().toString() for a in (window.open_action, window.save_action, window.undo_action,
+                                                    window.redo_action, window.play_action, window.next_frame_action,
+                                                    window.previous_frame_action)}
+    assert shortcuts == {"Ctrl+O", "Ctrl+S", "Ctrl+Z", "Ctrl+Shift+Z", "Space", "Right", "Left"}
+    # every action with a shortcut is in a menu too
+    in_menus = set()
+    for menu_action in window.menuBar().actions():
+        stack = [menu_action.menu()]
+        while stack:
+            menu = stack.pop()
+            for action in menu.actions():
+                in_menus.add(action)
+                if action.menu() is not None:
+                    stack.append(action.menu())
+    assert all(action in in_menus for action in window.actions() if not action.shortcut().isEmpty())
     items = [window.step_list.item(i) for i in range(window.step_list.count())]
     assert [item.text().split()[-1] for item in items] == [s.label.split()[-1] for s in STEPS]
-    assert items[0].flags() & Qt.ItemFlag.ItemIsEnabled
-    for item in items[1:]:
-        assert not item.flags() & Qt.ItemFlag.ItemIsEnabled
-        assert item.toolTip().startswith("Not available yet")
+    assert all(item.flags() & Qt.ItemFlag.ItemIsEnabled for item in items)
+    # without a target every later step says why it cannot run yet
+    assert items[0].toolTip() == ""
+    assert all(item.toolTip() == "Open a target first." for item in items[1:])
 
 
 def test_file_open_shows_a_shared_target(window, qtbot, monkeypatch, target_file):
@@ -222,7 +237,7 @@ def test_faceapp_gui_file_opens_the_window(qapp, target_file):
 def test_without_template_resources_the_window_says_so_and_still_opens_files(qtbot, monkeypatch,
                                                                                tmp_path, target_file):
     monkeypatch.setenv("FACEAPP_RESOURCES", str(tmp_path))
-    main_window_module.template_face.cache_clear()
+    main_window_module.clear_template_cache()
     try:
         win = MainWindow()
         qtbot.addWidget(win)
@@ -234,7 +249,7 @@ def test_without_template_resources_the_window_says_so_and_still_opens_files(qtb
         assert "hint" not in win.viewport.actors
         win.close()
     finally:
-        main_window_module.template_face.cache_clear()
+        main_window_module.clear_template_cache()
 
 
 def test_keys_in_the_viewport_are_the_windows(window, qtbot):

@@ -10,7 +10,7 @@ responsive. Cancel stops it at the next iteration. The parameter widgets edit th
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -126,6 +126,7 @@ class FitPanel(QWidget):
         self.frames_drawn = 0
         self._pending_step = None
         self._loading = False
+        self._editing = False
         layout = QVBoxLayout(self)
         self.status = QLabel()
         self.status.setObjectName("fit-status")
@@ -254,7 +255,11 @@ class FitPanel(QWidget):
             self.option_error.setText(str(error))
             return
         self.option_error.setText("")
-        self.project.set_options(options)
+        self._editing = True
+        try:
+            self.project.set_options(options)
+        finally:
+            self._editing = False
 
     def reset_options(self) -> None:
         from faceapp.core.nonrigid import RegistrationOptions
@@ -263,12 +268,8 @@ class FitPanel(QWidget):
         self.show_options()
 
     def _on_project_changed(self, aspect: str) -> None:
-        if aspect == "options" and not self._loading:
-            current = self.project.options
-            shown = {f.name: getattr(current, f.name) for f in fields(current)}
-            if shown.get("dense") != self.dense_check.isChecked() or \
-                    shown.get("smoothness") != self.smoothness.currentText():
-                self.show_options()
+        if aspect == "options" and not self._editing:
+            self.show_options()
         if aspect in ("landmarks", "target", "results", "options"):
             self.refresh()
 

@@ -229,7 +229,8 @@ class LandmarkInteraction(QObject):
         super().__init__(window)
         self.window = window
         self.active = False
-        self._press = None  # (x, y) of a left press not on a landmark
+        self._press = None  # (x, y) of the left press
+        self._candidate = None  # the placed landmark under the press (a drag would move it)
         self._dragging = None  # name of the landmark being dragged
         self._drag_position = None
         self._restore_current = None
@@ -260,22 +261,30 @@ class LandmarkInteraction(QObject):
         if kind == QEvent.Type.MouseButtonPress and event.button() == Qt.MouseButton.LeftButton \
                 and event.modifiers() == Qt.KeyboardModifier.NoModifier:
             x, y = event.position().x(), event.position().y()
+            self._press = (x, y)
             name = self.landmark_at(x, y)
             if name is not None:
-                self._dragging, self._drag_position = name, None
-                self._restore_current = self.editor.current
-                self.window.statusBar().showMessage(f"Moving {name}: drag along the surface", 3000)
-                return True  # no camera rotation while dragging a landmark
-            self._press = (x, y)
+                # on a placed landmark: a drag moves it, a click still places the current one
+                self._candidate, self._drag_position = name, None
+                return True  # no camera rotation from here
+            self._candidate = None
             return False
-        if kind == QEvent.Type.MouseMove and self._dragging is not None:
-            point = self.window.picker.pick(event.position().x(), event.position().y())
-            if point is not None:
-                self._drag_position = point
-                self.window.draw_landmarks(override={self._dragging: point})
+        if kind == QEvent.Type.MouseMove and self._candidate is not None:
+            x, y = event.position().x(), event.position().y()
+            if self._dragging is None and np.hypot(x - self._press[0], y - self._press[1]) > CLICK_SLOP_PIXELS:
+                self._dragging = self._candidate
+                self._restore_current = self.editor.current
+                self.window.statusBar().showMessage(f"Moving {self._dragging}: drag along the surface", 3000)
+            if self._dragging is not None:
+                point = self.window.picker.pick(x, y)
+                if point is not None:
+                    self._drag_position = point
+                    self.window.draw_landmarks(override={self._dragging: point})
             return True
         if kind == QEvent.Type.MouseButtonRelease and event.button() == Qt.MouseButton.LeftButton:
             x, y = event.position().x(), event.position().y()
+            press, self._press = self._press, None
+            candidate, self._candidate = self._candidate, None
             if self._dragging is not None:
                 name, point = self._dragging, self._drag_position
                 self._dragging = None
@@ -287,10 +296,9 @@ class LandmarkInteraction(QObject):
                     self.editor.select(restore)
                 self.window.draw_landmarks()
                 return True
-            press, self._press = self._press, None
             if press is not None and np.hypot(x - press[0], y - press[1]) <= CLICK_SLOP_PIXELS:
                 self.click(x, y)
-            return False
+            return candidate is not None
         return False
 
     def click(self, x: float, y: float) -> str | None:

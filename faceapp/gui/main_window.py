@@ -1,13 +1,18 @@
 """The main window: step list, step controls, viewport, timeline, menus and status bar.
 
 Layout (after Wrap's and Faceit's workflows, see STYLE.md): the job's steps in a list on the
-left, the current step's controls in a dock on the right, the 3D viewport (a
-``pyvistaqt.QtInteractor``) in the middle, the timeline along the bottom, a status bar with
-what is loaded or running. Steps that have no working controls yet are listed disabled with
-a tooltip saying so; each later part enables its step by adding its panel.
+left (Target, Landmarks, Fit, Maps, Expressions, Animate, Export), the current step's controls
+in a dock on the right, the 3D viewport (a ``pyvistaqt.QtInteractor``) in the middle, the
+timeline and curve editor along the bottom, a status bar with what is loaded or running. A
+step that cannot run yet says why in its tooltip and its panel ("3 landmarks missing").
 
-The window holds no pipeline logic: opening a file goes through
-:func:`faceapp.pipeline.target.load_target`, the same code the CLI uses.
+The window holds no pipeline logic and no document state: the document is the session's
+:class:`faceapp.session.project.Project` (landmarks, options, fit, clips; saved as a project
+file, autosaved for recovery); files are opened through :mod:`faceapp.pipeline.target`, the
+fit is :func:`faceapp.pipeline.register.register_target`, the expressions
+:func:`faceapp.pipeline.transfer.transfer_to_target`, the exports
+:func:`faceapp.pipeline.export.export_animation`, each in a worker thread
+(:mod:`faceapp.gui.workers`); only the GUI thread touches widgets and VTK.
 """
 
 from __future__ import annotations
@@ -16,47 +21,50 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
 import faceapp.gui  # noqa: F401  (sets QT_API=pyside6 before qtpy/pyvistaqt are imported)
 from PySide6.QtCore import QSettings, Qt, QTimer
-from PySide6.QtGui import QAction, QIcon, QKeySequence
-from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QFormLayout, QLabel,
-                               QListWidget, QListWidgetItem, QMainWindow, QMessageBox,
-                               QProgressBar, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
+from PySide6.QtGui import QAction, QActionGroup, QBrush, QColor, QIcon, QKeySequence
+from PySide6.QtWidgets import (QApplication, QComboBox, QDockWidget, QFileDialog, QFormLayout, QLabel, QListWidget,
+                               QListWidgetItem, QMainWindow, QMessageBox, QProgressBar, QPushButton, QScrollArea,
+                               QStackedWidget, QVBoxLayout, QWidget)
 from pyvistaqt import QtInteractor
-from superqt.utils import create_worker
 
 import faceapp
 from faceapp.core.mesh import Mesh
-from faceapp.errors import FaceappError
-from faceapp.gui.viewport import (BACKGROUND_BOTTOM, BACKGROUND_TOP, SKIN_COLOR, TEMPLATE_COLOR,
-                                  add_mesh_actor, frame_camera)
+from faceapp.errors import FaceappError, ProjectTargetError
+from faceapp.gui.viewport import (BACKGROUND_BOTTOM, BACKGROUND_TOP, TEMPLATE_COLOR, add_mesh_actor, frame_camera)
+from faceapp.gui.workers import RUNNING_WORKERS, error_text, start_worker  # noqa: F401 (RUNNING_WORKERS: tests)
 
-MESH_FILE_FILTER = ("Meshes and point clouds (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp);;"
-                    "All files (*)")
+MESH_FILE_FILTER = ("Meshes, point clouds and projects (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp *.faceapp);;"
+                    "Meshes and point clouds (*.obj *.ply *.stl *.off *.glb *.gltf *.vtk *.vtp);;"
+                    "faceapp projects (*.faceapp);;All files (*)")
+PROJECT_FILE_FILTER = "faceapp projects (*.faceapp);;All files (*)"
 MAX_RECENT_FILES = 8
-# Background workers still running, kept alive here so a worker outlives a closed window
-# (its results are then dropped) instead of being deleted while its thread runs.
-RUNNING_WORKERS: set = set()
+#: autosave period while there are unsaved changes (a crash loses at most this much work)
+AUTOSAVE_MS = 30_000
 AXIS_VECTORS = {"+X": (1.0, 0.0, 0.0), "-X": (-1.0, 0.0, 0.0), "+Y": (0.0, 1.0, 0.0),
                 "-Y": (0.0, -1.0, 0.0), "+Z": (0.0, 0.0, 1.0), "-Z": (0.0, 0.0, -1.0)}
+UNAVAILABLE_COLOR = QColor("#8a9099")
 
 
 @dataclass(frozen=True)
 class Step:
-    """One entry of the step list: ``key``, label, and why it is unavailable (None: available)."""
+    """One entry of the step list: ``key`` and label."""
 
     key: str
     label: str
-    unavailable: str | None = None
 
 
 STEPS = (
     Step("target", "1  Target"),
-    Step("landmarks", "2  Landmarks", "Not available yet: landmark placement comes with a later version."),
-    Step("fit", "3  Fit", "Not available yet: fitting the template to the target comes with a later version."),
-    Step("expressions", "4  Expressions", "Not available yet: expression transfer comes with a later version."),
-    Step("animate", "5  Animate", "Not available yet: the AU timeline comes with a later version."),
-    Step("export", "6  Export", "Not available yet: exports come with a later version."),
+    Step("landmarks", "2  Landmarks"),
+    Step("fit", "3  Fit"),
+    Step("maps", "4  Maps"),
+    Step("expressions", "5  Expressions"),
+    Step("animate", "6  Animate"),
+    Step("export", "7  Export"),
 )
 
 
@@ -70,45 +78,93 @@ def icon_path() -> Path | None:
 
 
 @lru_cache(maxsize=1)
-def template_face() -> Mesh | None:
-    """The template face to show (the dense template level), or None when its resources are
-    missing or broken (the viewport then says so)."""
+def template_model():
+    """The template (:class:`faceapp.io.template.Template`), or None when its resources are
+    missing or broken (the window then says so and still opens files)."""
     from faceapp.io.template import load_template
 
     try:
-        level = load_template().dense
+        return load_template()
     except FaceappError:
         return None
-    return Mesh.from_triangles(level.neutral, level.triangles)
+
+
+@lru_cache(maxsize=1)
+def template_face() -> Mesh | None:
+    """The template face to show on the start screen (the dense level), or None."""
+    template = template_model()
+    if template is None:
+        return None
+    return Mesh.from_triangles(template.dense.neutral, template.dense.triangles)
+
+
+def clear_template_cache() -> None:
+    """Forget the loaded template (tests that change ``FACEAPP_RESOURCES``)."""
+    template_model.cache_clear()
+    template_face.cache_clear()
+
+
+def starting_clips(template) -> tuple[dict, str | None]:
+    """The shipped emotion presets ({name: Clip}) and a problem message (None when fine)."""
+    from faceapp.io.emotions import load_emotions
+
+    try:
+        known = None if template is None else [e.key for e in template.aus] + list(template.shape_names)
+        return load_emotions(known_keys=known), None
+    except FaceappError as error:
+        return {}, error_text(error)
 
 
 class MainWindow(QMainWindow):
-    """faceapp's main window (see the module docstring for the layout)."""
+    """faceapp's main window (see the module docstring).
 
-    def __init__(self, parent: QWidget | None = None):
+    recovery_dir : where autosaves go (default :func:`faceapp.io.project.recovery_dir`)
+    """
+
+    def __init__(self, parent: QWidget | None = None, recovery_dir=None):
         super().__init__(parent)
+        from faceapp.gui.picking import SurfacePicker
+        from faceapp.gui.scene import Scene
+        from faceapp.io.project import recovery_dir as default_recovery_dir
+        from faceapp.session.project import Project
+        from faceapp.session.timeline import Timeline
+
         self.setWindowTitle("faceapp")
         self.setObjectName("faceapp-main-window")
         self.setAcceptDrops(True)
         path = icon_path()
         if path is not None:
             self.setWindowIcon(QIcon(str(path)))
+        self.closed = False
         self.target = None  # faceapp.pipeline.target.Target once a file is open
         self.target_axes = None  # (up, forward) signed axis names of the target, once estimated
+        self.transfer = None  # faceapp.pipeline.transfer.TargetTransfer of the current fit
+        self.animator = None  # faceapp.gui.timeline.Animator over the transfer's deltas
+        self.display = "neutral"  # what the target shows: "neutral", "preview" (sliders) or "clip"
+        self.transfer_running = False
+        self._loading_project = False
         self._describe_worker = None
-        self._closed = False
-        self.template = template_face()
+        self._transfer_worker = None
+        self._busy: dict[str, str] = {}
+        self.recovery_dir = Path(recovery_dir) if recovery_dir is not None else default_recovery_dir()
+        self.template = template_model()
+        self.template_mesh = template_face()
+        clips, clip_problem = starting_clips(self.template)
+        names = self.template.landmark_names if self.template is not None else ()
+        self.project = Project(names, clips)
+        self.timeline = Timeline(loop=True)
 
         # off_screen=False explicitly: modules that render off-screen may have set the global
         # pyvista.OFF_SCREEN, which QtInteractor would otherwise follow (and have no interactor).
         self.viewport = QtInteractor(self, off_screen=False)
         self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
-        # The keyboard belongs to the window's actions (F, W, later Space and the arrows):
-        # drop VTK's one-letter interactor keys (3 = stereo, e = exit, p = pick...) and
-        # pyvista's defaults (q, v, b, Up/Down...).
+        # The keyboard belongs to the window's actions (F, W, Space, the arrows...): drop VTK's
+        # one-letter interactor keys (3 = stereo, e = exit, p = pick...) and pyvista's defaults.
         self.viewport.iren.clear_key_event_callbacks()
         self.viewport.iren.interactor.RemoveObservers("CharEvent")
         self.setCentralWidget(self.viewport)
+        self.scene = Scene(self.viewport, self.template)
+        self.picker = SurfacePicker(self.viewport, self.scene)
 
         self._build_actions()
         self._build_menus()
@@ -116,28 +172,77 @@ class MainWindow(QMainWindow):
         self._build_timeline()
         self._build_status_bar()
         self._restore_settings()
+        self.project.changed.connect(self._on_project_changed)
+        self.project.landmarks.current_changed.connect(lambda _name: self.draw_landmarks())
+        self.autosave_timer = QTimer(self)
+        self.autosave_timer.setInterval(AUTOSAVE_MS)
+        self.autosave_timer.timeout.connect(self.autosave)
+        self.autosave_timer.start()
         self.show_template_face()
+        self.update_steps()
+        if clip_problem:
+            self.statusBar().showMessage(f"Emotion presets not loaded: {clip_problem}", 10000)
 
     # ------------------------------------------------------------------ construction
+    def _action(self, text: str, slot, shortcut=None, tip: str = "", checkable: bool = False) -> QAction:
+        action = QAction(text, self, checkable=checkable)
+        if shortcut is not None:
+            action.setShortcut(QKeySequence(shortcut))
+        if tip:
+            action.setStatusTip(tip)
+            action.setToolTip(tip)
+        (action.toggled if checkable else action.triggered).connect(slot)
+        self.addAction(action)  # shortcuts work whatever has the focus
+        return action
+
     def _build_actions(self) -> None:
-        self.open_action = QAction("&Open...", self, shortcut=QKeySequence.StandardKey.Open,
-                                   statusTip="Open a target mesh or point cloud")
-        self.open_action.triggered.connect(self.choose_file)
-        self.quit_action = QAction("&Quit", self, shortcut=QKeySequence.StandardKey.Quit)
-        self.quit_action.triggered.connect(self.close)
-        self.reset_camera_action = QAction("&Reset camera", self, shortcut=QKeySequence("F"),
-                                           statusTip="Frame the shown mesh, seen from the front")
-        self.reset_camera_action.triggered.connect(self.reset_camera)
-        self.show_template_action = QAction("Show &template", self, checkable=True,
-                                            shortcut=QKeySequence("Ctrl+T"),
-                                            statusTip="Show the template face instead of the target")
+        Key = QKeySequence.StandardKey
+        self.open_action = self._action("&Open...", self.choose_file, Key.Open,
+                                        "Open a target mesh, point cloud or faceapp project")
+        self.save_action = self._action("&Save project", lambda: self.save_project(), Key.Save,
+                                        "Save the project (target reference, landmarks, parameters, fit, curves)")
+        self.save_as_action = self._action("Save project &as...", lambda: self.save_project(ask=True),
+                                           "Ctrl+Shift+S", "Save the project under a new name")
+        self.load_landmarks_action = self._action("&Load landmarks...", self.load_landmarks, None,
+                                                  "Read a landmark file for the target")
+        self.save_landmarks_action = self._action("Save &landmarks...", self.save_landmarks, None,
+                                                  "Write the placed landmarks as a landmark file")
+        self.export_action = self._action("&Export...", self.open_export_dialog, "Ctrl+E",
+                                          "Export the animation (glb, frames, video, curves, shapes)")
+        self.quit_action = self._action("&Quit", self.close, Key.Quit)
+        self.undo_action = self._action("&Undo", self.undo, "Ctrl+Z", "Undo the last landmark or curve edit")
+        self.redo_action = self._action("&Redo", self.redo, "Ctrl+Shift+Z", "Redo")
+        self.delete_landmark_action = self._action("&Remove landmark", self.delete_landmark, "Delete",
+                                                   "Remove the current landmark")
+        self.mirror_action = self._action("&Mirror partner", self.mirror_landmark, "M",
+                                          "Place the current landmark by mirroring its left/right partner")
+        self.propose_action = self._action("&Propose landmarks", self.propose_landmarks, "Ctrl+P",
+                                           "Detect the face and propose all 44 landmarks")
+        self.run_fit_action = self._action("&Run fit", lambda: self.fit_panel.run(), "Ctrl+R",
+                                           "Fit the template to the target")
+        self.cancel_fit_action = self._action("&Cancel fit", lambda: self.fit_panel.cancel(), "Escape",
+                                              "Stop the running fit at its next iteration")
+        self.play_action = self._action("&Play / pause", self.toggle_play, "Space", "Play or pause the clip")
+        self.next_frame_action = self._action("&Next frame", lambda: self.step_frame(1), "Right")
+        self.previous_frame_action = self._action("P&revious frame", lambda: self.step_frame(-1), "Left")
+        self.reset_camera_action = self._action("&Reset camera", self.reset_camera, "F",
+                                                "Frame the shown mesh, seen from the front")
+        self.show_template_action = self._action("Show &template only", self._on_show_template, "Ctrl+T",
+                                                 "Show the template face instead of the target", checkable=True)
         self.show_template_action.setEnabled(False)
-        self.show_template_action.toggled.connect(self._on_show_template)
-        self.wireframe_action = QAction("&Wireframe", self, checkable=True, shortcut=QKeySequence("W"),
-                                        statusTip="Draw the mesh's edges instead of its shaded surface")
-        self.wireframe_action.toggled.connect(self._apply_style)
-        self.about_action = QAction("&About faceapp", self)
-        self.about_action.triggered.connect(self.show_about)
+        self.template_mode_actions = {}
+        group = QActionGroup(self)
+        for mode, label in (("hidden", "Template &hidden"), ("beside", "Template &beside the target"),
+                            ("overlay", "Template &overlaid")):
+            action = QAction(label, self, checkable=True)
+            action.setData(mode)
+            group.addAction(action)
+            action.triggered.connect(lambda _checked=False, m=mode: self.set_template_mode(m))
+            self.template_mode_actions[mode] = action
+        self.template_mode_actions["hidden"].setChecked(True)
+        self.wireframe_action = self._action("&Wireframe", self._apply_style, "W",
+                                             "Draw the mesh's edges instead of its shaded surface", checkable=True)
+        self.about_action = self._action("&About faceapp", self.show_about)
 
     def _build_menus(self) -> None:
         menu_bar = self.menuBar()
@@ -145,24 +250,47 @@ class MainWindow(QMainWindow):
         file_menu.addAction(self.open_action)
         self.recent_menu = file_menu.addMenu("Open &recent")
         file_menu.addSeparator()
+        for action in (self.save_action, self.save_as_action):
+            file_menu.addAction(action)
+        file_menu.addSeparator()
+        for action in (self.load_landmarks_action, self.save_landmarks_action, self.export_action):
+            file_menu.addAction(action)
+        file_menu.addSeparator()
         file_menu.addAction(self.quit_action)
+        edit_menu = menu_bar.addMenu("&Edit")
+        for action in (self.undo_action, self.redo_action):
+            edit_menu.addAction(action)
+        edit_menu.addSeparator()
+        for action in (self.delete_landmark_action, self.mirror_action, self.propose_action):
+            edit_menu.addAction(action)
         self.view_menu = menu_bar.addMenu("&View")
         self.view_menu.addAction(self.reset_camera_action)
         self.view_menu.addAction(self.show_template_action)
+        for action in self.template_mode_actions.values():
+            self.view_menu.addAction(action)
         self.view_menu.addAction(self.wireframe_action)
         self.view_menu.addSeparator()
+        fit_menu = menu_bar.addMenu("F&it")
+        fit_menu.addAction(self.run_fit_action)
+        fit_menu.addAction(self.cancel_fit_action)
+        animation_menu = menu_bar.addMenu("&Animation")
+        for action in (self.play_action, self.next_frame_action, self.previous_frame_action):
+            animation_menu.addAction(action)
         help_menu = menu_bar.addMenu("&Help")
         help_menu.addAction(self.about_action)
 
     def _build_steps(self) -> None:
+        from faceapp.gui.curve_editor import CurveCanvas, CurvePanel
+        from faceapp.gui.expression_panel import ExpressionPanel
+        from faceapp.gui.fit_panel import FitPanel
+        from faceapp.gui.landmark_panel import LandmarkInteraction, LandmarkPanel
+        from faceapp.gui.maps_panel import MapsPanel
+
         self.step_list = QListWidget()
         self.step_list.setObjectName("step-list")
         for step in STEPS:
             item = QListWidgetItem(step.label)
             item.setData(Qt.ItemDataRole.UserRole, step.key)
-            if step.unavailable:
-                item.setFlags(item.flags() & ~Qt.ItemFlag.ItemIsEnabled)
-                item.setToolTip(step.unavailable)
             self.step_list.addItem(item)
         steps_dock = QDockWidget("Steps", self)
         steps_dock.setObjectName("steps-dock")
@@ -170,10 +298,24 @@ class MainWindow(QMainWindow):
         steps_dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable)
         self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, steps_dock)
 
+        self.curve_canvas = CurveCanvas(self)
+        self.landmark_panel = LandmarkPanel(self)
+        self.landmarking = LandmarkInteraction(self)
+        self.fit_panel = FitPanel(self)
+        self.maps_panel = MapsPanel(self)
+        self.expression_panel = ExpressionPanel(self)
+        self.curve_panel = CurvePanel(self, self.curve_canvas)
+        self.panels = {"target": self._build_target_panel(), "landmarks": self.landmark_panel,
+                       "fit": self.fit_panel, "maps": self.maps_panel, "expressions": self.expression_panel,
+                       "animate": self.curve_panel, "export": self._build_export_panel()}
         self.step_panels = QStackedWidget()
-        self.panels = {"target": self._build_target_panel()}
+        self._panel_pages = {}
         for key, panel in self.panels.items():
-            self.step_panels.addWidget(panel)
+            page = QScrollArea()
+            page.setWidgetResizable(True)
+            page.setWidget(panel)
+            self._panel_pages[key] = page
+            self.step_panels.addWidget(page)
         self.step_dock = QDockWidget("Target", self)
         self.step_dock.setObjectName("step-dock")
         self.step_dock.setWidget(self.step_panels)
@@ -182,7 +324,7 @@ class MainWindow(QMainWindow):
         self.step_list.setCurrentRow(0)
         for dock in (steps_dock, self.step_dock):
             self.view_menu.addAction(dock.toggleViewAction())
-        self.resizeDocks([steps_dock, self.step_dock], [180, 260], Qt.Orientation.Horizontal)
+        self.resizeDocks([steps_dock, self.step_dock], [150, 360], Qt.Orientation.Horizontal)
 
     def _build_target_panel(self) -> QWidget:
         panel = QWidget()
@@ -199,23 +341,51 @@ class MainWindow(QMainWindow):
             value.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
             self.target_labels[key] = value
             form.addRow(label, value)
+        self.template_mode_combo = QComboBox()
+        self.template_mode_combo.setObjectName("template-mode")
+        for mode, label in (("hidden", "hidden"), ("beside", "beside the target"), ("overlay", "overlaid")):
+            self.template_mode_combo.addItem(label, mode)
+        self.template_mode_combo.currentIndexChanged.connect(
+            lambda i: self.set_template_mode(self.template_mode_combo.itemData(i)))
+        form.addRow("Template", self.template_mode_combo)
         layout.addLayout(form)
-        hint = QLabel("Open a face scan, sculpt or point cloud (OBJ, PLY, STL, OFF, glTF, VTK): "
-                      "File > Open, or drop a file on the window.")
+        hint = QLabel("Open a face scan, sculpt or point cloud (OBJ, PLY, STL, OFF, glTF, VTK) or a faceapp "
+                      "project: File > Open, or drop a file on the window.")
         hint.setWordWrap(True)
         hint.setObjectName("target-hint")
         layout.addWidget(hint)
         layout.addStretch(1)
         return panel
 
+    def _build_export_panel(self) -> QWidget:
+        panel = QWidget()
+        layout = QVBoxLayout(panel)
+        self.export_status = QLabel()
+        self.export_status.setWordWrap(True)
+        layout.addWidget(self.export_status)
+        button = QPushButton("Export...")
+        button.setObjectName("export-open")
+        button.clicked.connect(self.open_export_dialog)
+        self.export_button = button
+        layout.addWidget(button)
+        layout.addStretch(1)
+        return panel
+
     def _build_timeline(self) -> None:
-        label = QLabel("Timeline: not available yet (it comes with expression transfer).")
-        label.setEnabled(False)
-        label.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        from faceapp.gui.timeline import TimelineBar
+
+        self.timeline_bar = TimelineBar(self)
+        holder = QWidget()
+        layout = QVBoxLayout(holder)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.setSpacing(0)
+        layout.addWidget(self.timeline_bar)
+        layout.addWidget(self.curve_canvas, 1)
         self.timeline_dock = QDockWidget("Timeline", self)
         self.timeline_dock.setObjectName("timeline-dock")
-        self.timeline_dock.setWidget(label)
+        self.timeline_dock.setWidget(holder)
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, self.timeline_dock)
+        self.resizeDocks([self.timeline_dock], [190], Qt.Orientation.Vertical)
         self.view_menu.addAction(self.timeline_dock.toggleViewAction())
 
     def _build_status_bar(self) -> None:
@@ -236,7 +406,7 @@ class MainWindow(QMainWindow):
         settings = self._settings()
         geometry = settings.value("window/geometry")
         if geometry is None or not self.restoreGeometry(geometry):
-            self.resize(1280, 800)
+            self.resize(1380, 860)
         state = settings.value("window/state")
         if state is not None:
             self.restoreState(state)
@@ -250,7 +420,7 @@ class MainWindow(QMainWindow):
         return [str(v) for v in value or []]
 
     def _remember_recent(self, path: Path) -> None:
-        entry = str(path.resolve())
+        entry = str(Path(path).resolve())
         files = [entry] + [f for f in self.recent_files() if f != entry]
         self._settings().setValue("recent/files", files[:MAX_RECENT_FILES])
         self._update_recent_menu()
@@ -265,54 +435,91 @@ class MainWindow(QMainWindow):
             action.triggered.connect(lambda _checked=False, f=file: self.open_file(f))
         self.recent_menu.setEnabled(bool(files))
 
+    # ------------------------------------------------------------------ busy indicator
+    def set_busy(self, key: str, text: str | None) -> None:
+        """Show (text) or clear (None) one background job in the status bar's busy indicator."""
+        if text is None:
+            self._busy.pop(key, None)
+        else:
+            self._busy[key] = text
+        if self.closed:
+            return
+        self.busy_bar.setVisible(bool(self._busy))
+        self.busy_bar.setToolTip("; ".join(self._busy.values()))
+
     # ------------------------------------------------------------------ viewport
+    @property
+    def target_polydata(self):
+        """The target's PolyData in the viewport (None without a target)."""
+        return self.scene.target_polydata
+
     def show_template_face(self) -> None:
-        """Show the template face alone (the start screen, and View > Show template)."""
-        self.viewport.remove_actor("target", render=False)
-        if self.template is None:
+        """Show the template face alone (the start screen, and View > Show template only)."""
+        for name in ("target", "template", "landmarks", "current-landmark", "hint"):
+            self.viewport.remove_actor(name, render=False)
+        for name in list(self.viewport.scalar_bars.keys()):
+            self.viewport.remove_scalar_bar(name, render=False)
+        self.scene.template_actor = None
+        if self.template_mesh is None:
             self.viewport.add_text("Template resources not found: File > Open a target", name="hint",
                                    position="upper_left", font_size=12, color="white")
             self.mesh_label.setText("")
         else:
-            add_mesh_actor(self.viewport, self.template, "template", color=TEMPLATE_COLOR)
-            self.mesh_label.setText(f"template: {self.template.n_vertices:,} vertices")
+            add_mesh_actor(self.viewport, self.template_mesh, "template", color=TEMPLATE_COLOR)
+            self.mesh_label.setText(f"template: {self.template_mesh.n_vertices:,} vertices")
         self._apply_style(render=False)
         self.reset_camera()
 
     def show_target(self) -> None:
-        """Show the loaded target alone."""
+        """Show the loaded target (with the template as its mode says, the landmarks, the map)."""
         self.viewport.remove_actor("template", render=False)
         self.viewport.remove_actor("hint", render=False)
-        _, self.target_polydata = add_mesh_actor(self.viewport, self.target.mesh, "target",
-                                                 color=SKIN_COLOR)
+        scene = self.scene
+        map_state = scene.map_state
+        if map_state is not None:
+            scene.show_map(*map_state[:2], clim=map_state[2], title=map_state[3], cmap=map_state[4], render=False)
+        else:
+            scene.add_target_actor()
+            scene.update_template(render=False)
         mesh = self.target.mesh
-        self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, "
-                                f"{mesh.n_faces:,} faces")
+        self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, {mesh.n_faces:,} faces")
+        self.draw_landmarks(render=False)
         self._apply_style(render=False)
         self.reset_camera()
 
+    @property
+    def showing_target(self) -> bool:
+        return self.target is not None and not self.show_template_action.isChecked()
+
     def shown_mesh(self) -> Mesh | None:
         """The mesh in the viewport now (the target, or the template when it is shown)."""
-        if self.target is not None and not self.show_template_action.isChecked():
+        if self.showing_target:
             return self.target.mesh
-        return self.template
+        return self.template_mesh
 
     def reset_camera(self) -> None:
         """Frame the shown mesh from the front (View > Reset camera, key F)."""
         mesh = self.shown_mesh()
         if mesh is not None and mesh.n_vertices:
             up = forward = None
-            if mesh is not self.template and self.target_axes is not None:
+            bounds = mesh.bounds
+            if mesh is not self.template_mesh and self.target_axes is not None:
                 up, forward = (AXIS_VECTORS[axis] for axis in self.target_axes)
-            frame_camera(self.viewport, mesh.bounds, up=up, forward=forward)
+            if mesh is not self.template_mesh and self.scene.template_actor is not None:
+                shown = self.scene.template_points()
+                bounds = np.array([np.minimum(bounds[0], shown.min(axis=0)), np.maximum(bounds[1], shown.max(axis=0))])
+            frame_camera(self.viewport, bounds, up=up, forward=forward)
         self.viewport.render()
 
     def _apply_style(self, *_args, render: bool = True) -> None:
         """Surface or wireframe for the shown meshes (View > Wireframe); points stay points."""
         style = "wireframe" if self.wireframe_action.isChecked() else "surface"
-        for name in ("template", "target"):
-            actor = self.viewport.actors.get(name)
-            if actor is not None and actor.prop.style.lower() != "points":
+        actor = self.viewport.actors.get("target")
+        if actor is not None and actor.prop.style.lower() != "points":
+            actor.prop.style = style
+        if not self.showing_target:
+            actor = self.viewport.actors.get("template")
+            if actor is not None:
                 actor.prop.style = style
         if render:
             self.viewport.render()
@@ -322,23 +529,377 @@ class MainWindow(QMainWindow):
             self.show_template_face()
         else:
             self.show_target()
+        self._sync_interaction()
+
+    def set_template_mode(self, mode: str, render: bool = True) -> None:
+        """Template hidden, beside the target or overlaid on it (View menu, Target panel)."""
+        if mode is None:
+            return
+        self.template_mode_actions[mode].setChecked(True)
+        index = self.template_mode_combo.findData(mode)
+        if index >= 0 and self.template_mode_combo.currentIndex() != index:
+            self.template_mode_combo.blockSignals(True)
+            self.template_mode_combo.setCurrentIndex(index)
+            self.template_mode_combo.blockSignals(False)
+        if not self.showing_target:
+            self.scene.template_mode = mode
+            return
+        self.scene.set_template_mode(mode, render=render)
+
+    def _place_template(self) -> None:
+        """Place the source template in the target frame: by the fit when there is one, else by
+        the placed landmarks (4 or more), else by the target's axes and size."""
+        if self.template is None or self.target is None:
+            return
+        scene = self.scene
+        results = self.project.results
+        if results is not None:
+            scene.set_template_placement(self.template.dense.neutral, results.conformed, render=False)
+            scene.set_template_vertices(results.conformed, "dense", render=False)
+            return
+        editor = self.project.landmarks
+        placed = editor.placed()
+        template_points = self.template.dense.landmark_positions()
+        index = [self.template.landmark_index(n) for n in placed]
+        points = np.array([editor.position(n) for n in placed]).reshape(-1, 3)
+        scene.set_template_placement(template_points[index], points, render=False)
+        if not self.fit_panel.running:
+            scene.set_template_vertices(None, "dense", render=False)
+
+    # ------------------------------------------------------------------ landmarks in the viewport
+    def draw_landmarks(self, override: dict | None = None, render: bool = True) -> None:
+        """Draw the placed landmarks (placed green, to-check orange) and the current one (yellow, big)."""
+        from faceapp.gui.landmark_panel import CHECK_BELOW
+        from faceapp.gui.scene import LANDMARK_COLORS
+
+        if not self.showing_target:
+            return
+        editor = self.project.landmarks
+        names = editor.placed()
+        positions = {n: editor.position(n) for n in names}
+        positions.update(override or {})
+        names = list(positions)
+        colors = []
+        for name in names:
+            confidence = editor.confidence(name)
+            colors.append(LANDMARK_COLORS["check" if confidence is not None and confidence < CHECK_BELOW
+                                          else "placed"])
+        current = editor.current
+        current_point = positions.get(current) if current is not None else None
+        if override:
+            current_point = next(iter(override.values()))
+        self.scene.set_landmarks(np.array([positions[n] for n in names]).reshape(-1, 3),
+                                 np.array(colors, dtype=np.uint8).reshape(-1, 3), current_point, render=render)
+
+    def _sync_interaction(self) -> None:
+        """Clicks place landmarks only in the Landmarks step, on the shown target."""
+        self.landmarking.active = self.current_step() == "landmarks" and self.showing_target
+
+    # ------------------------------------------------------------------ steps
+    def current_step(self) -> str:
+        item = self.step_list.currentItem()
+        return item.data(Qt.ItemDataRole.UserRole) if item is not None else "target"
+
+    def select_step(self, key: str) -> None:
+        keys = [s.key for s in STEPS]
+        self.step_list.setCurrentRow(keys.index(key))
+
+    def step_blocker(self, key: str) -> str | None:
+        """Why a step cannot do its work yet, or None."""
+        if key == "target":
+            return None
+        if self.template is None:
+            return "The template resources are missing."
+        if self.target is None:
+            return "Open a target first."
+        if key == "landmarks":
+            return None
+        if key == "fit":
+            return self.fit_panel.blocker()
+        if self.project.results is None:
+            reason = self.fit_panel.blocker()
+            return reason if reason is not None else "Run the fit first."
+        if key == "maps":
+            return None
+        if self.project.expression_deltas is None:
+            return "Transferring the expressions..." if self.transfer_running else "The expressions are not transferred yet."
+        return None
+
+    def update_steps(self) -> None:
+        for row, step in enumerate(STEPS):
+            item = self.step_list.item(row)
+            reason = self.step_blocker(step.key)
+            item.setToolTip(reason or "")
+            item.setForeground(QBrush(UNAVAILABLE_COLOR) if reason else QBrush())
+        export_reason = self.step_blocker("export")
+        self.export_status.setText(export_reason or "Write the animation of the target: glb, frames, video, "
+                                                    "curves or shapes.")
+        self.export_button.setEnabled(export_reason is None)
+        self.export_action.setEnabled(export_reason is None)
+        editor = self.project.landmarks
+        if self.current_step() == "animate":
+            self.undo_action.setEnabled(self.project.can_undo_clips)
+            self.redo_action.setEnabled(self.project.can_redo_clips)
+        else:
+            self.undo_action.setEnabled(editor.can_undo)
+            self.redo_action.setEnabled(editor.can_redo)
+        has_target = self.target is not None and self.template is not None
+        self.propose_action.setEnabled(has_target and not self._busy.get("propose"))
+        self.load_landmarks_action.setEnabled(has_target)
+        self.save_landmarks_action.setEnabled(bool(editor.placed()))
+        self.save_action.setEnabled(self.target is not None)
+        self.save_as_action.setEnabled(self.target is not None)
+        title = self.project.name + (" *" if self.project.dirty else "")
+        self.setWindowTitle(f"{title} - faceapp" if self.target is not None or self.project.path else "faceapp")
+
+    def _on_step_changed(self, current, _previous) -> None:
+        if current is None:
+            return
+        key = current.data(Qt.ItemDataRole.UserRole)
+        page = self._panel_pages.get(key)
+        if page is not None:
+            self.step_panels.setCurrentWidget(page)
+            self.step_dock.setWindowTitle(current.text().split(maxsplit=1)[-1])
+        if key == "expressions":
+            self.show_preview()
+        elif key == "animate":
+            self.show_clip_frame()
+        self._sync_interaction()
+        self.update_steps()
+
+    def _on_project_changed(self, aspect: str) -> None:
+        if self.closed or self._loading_project:
+            return
+        if aspect == "landmarks":
+            self.draw_landmarks()
+            if self.project.results is None and self.scene.template_mode != "hidden":
+                self._place_template()
+                self.scene.update_template()
+        elif aspect == "results":
+            self.transfer = self.animator = None
+            self.display = "neutral"
+            self.scene.reset_target_vertices(render=False)
+            self._place_template()
+            self.scene.update_template()
+            if self.project.results is not None:
+                self.start_transfer()
+        elif aspect == "clips" and self.display == "clip":
+            self.show_clip_frame()
+        self.update_steps()
+
+    # ------------------------------------------------------------------ expressions
+    def start_transfer(self) -> None:
+        """Transfer every shape and AU onto the target in the background (after a fit or a load)."""
+        from faceapp.gui.expression_panel import transfer_job
+
+        results, target = self.project.results, self.target
+        if results is None or target is None or self.template is None:
+            return
+        self.transfer_running = True
+        self.set_busy("transfer", "Transferring the expressions")
+        self.statusBar().showMessage("Transferring the expressions to the target...")
+
+        def done(transfer):
+            if self.closed or self.target is not target or self.project.results is not results:
+                return
+            from faceapp.gui.timeline import Animator
+
+            self.transfer = transfer
+            self.animator = Animator(target.mesh.vertices, transfer.names, transfer.target_deltas)
+            self.project.set_expressions(transfer.names, transfer.target_deltas)
+            self.statusBar().showMessage(f"{len(transfer.names)} shapes and AUs transferred to the target", 6000)
+            self.expression_panel.refresh()
+            if self.current_step() == "expressions":
+                self.show_preview()
+            elif self.current_step() == "animate":
+                self.show_clip_frame()
+
+        def failed(error):
+            if not self.closed and self.target is target:
+                self.show_error("Expression transfer failed", error_text(error))
+
+        def finished():
+            self.transfer_running = False
+            self.set_busy("transfer", None)
+            if not self.closed:
+                self.update_steps()
+                self.expression_panel.refresh()
+
+        self._transfer_worker = start_worker(transfer_job, target.mesh, results.conformed, self.template,
+                                             results.face_size, on_return=done, on_error=failed, on_finish=finished)
+
+    def show_preview(self) -> None:
+        """The target with the AU sliders' weights (the Expressions step)."""
+        if self.animator is None or not self.showing_target:
+            return
+        self.display = "preview"
+        self.scene.set_target_vertices(self.animator.preview_frame(self.project.preview))
+
+    def show_clip_frame(self) -> None:
+        """The target at the timeline's frame of the current clip."""
+        if self.animator is None or not self.showing_target:
+            self.curve_canvas.update()
+            return
+        clip = self.project.clips.get(self.project.current_clip or "")
+        if clip is None:
+            return
+        self.display = "clip"
+        self.scene.set_target_vertices(self.animator.clip_frame(clip, self.timeline.frame))
+        self.curve_canvas.update()
+
+    def toggle_play(self) -> None:
+        self.timeline.toggle()
+
+    def step_frame(self, count: int) -> None:
+        self.timeline.pause()
+        self.display = "clip"
+        self.timeline.step(count)
+        self.show_clip_frame()
+
+    # ------------------------------------------------------------------ landmark actions
+    def undo(self) -> None:
+        if self.current_step() == "animate":
+            self.project.undo_clips()
+        else:
+            self.project.landmarks.undo()
+        self.update_steps()
+
+    def redo(self) -> None:
+        if self.current_step() == "animate":
+            self.project.redo_clips()
+        else:
+            self.project.landmarks.redo()
+        self.update_steps()
+
+    def delete_landmark(self) -> None:
+        editor = self.project.landmarks
+        if editor.current is not None and editor.position(editor.current) is not None:
+            name = editor.current
+            editor.remove(name)
+            self.statusBar().showMessage(f"Removed {name}", 3000)
+
+    def surface_index(self):
+        """The target's SurfaceIndex (built once per target) for snapping points onto it."""
+        if getattr(self, "_surface_for", None) is not self.target:
+            from faceapp.core.correspondence import SurfaceIndex
+
+            self._surface = SurfaceIndex.from_mesh(self.target.mesh)
+            self._surface_for = self.target
+        return self._surface
+
+    def mirror_landmark(self) -> None:
+        """Place the current landmark at its mirrored L/R partner, snapped onto the surface."""
+        editor = self.project.landmarks
+        name = editor.current
+        proposal = None if name is None or self.target is None else editor.mirror_proposal(name)
+        if proposal is None:
+            self.statusBar().showMessage("Mirroring needs the partner placed and two left/right pairs", 4000)
+            return
+        snapped = self.surface_index().closest(proposal.reshape(1, 3)).points[0]
+        editor.place(snapped, name=name)
+        self.statusBar().showMessage(f"Placed {name} by mirroring its partner", 4000)
+
+    def propose_landmarks(self) -> None:
+        """Run the automatic landmark proposal in the background; the result is one undo step."""
+        from faceapp.pipeline.propose import propose_landmarks
+
+        target = self.target
+        if target is None or self.template is None or "propose" in self._busy:
+            return
+        self.set_busy("propose", "Proposing landmarks")
+        self.statusBar().showMessage("Proposing landmarks (detecting the face)...")
+        self.update_steps()
+
+        def done(proposal):
+            if self.closed or self.target is not target:
+                return
+            positions = {n: p for n, p in zip(proposal.names, proposal.positions)}
+            confidence = {n: float(c) for n, c in zip(proposal.names, proposal.confidence)}
+            self.project.landmarks.set_all(positions, confidence, label="propose landmarks")
+            flagged = len(proposal.flagged)
+            self.statusBar().showMessage(f"Proposed {len(positions)} landmarks in {proposal.seconds:.1f} s"
+                                         + (f"; {flagged} to check (orange)" if flagged else ""), 10000)
+
+        def failed(error):
+            if not self.closed:
+                self.show_error("Landmark proposal failed", error_text(error))
+
+        def finished():
+            self.set_busy("propose", None)
+            if not self.closed:
+                self.update_steps()
+
+        start_worker(propose_landmarks, target.mesh, on_return=done, on_error=failed, on_finish=finished)
+
+    def load_landmarks(self, path=None) -> bool:
+        from faceapp.gui.landmark_panel import choose_landmark_file
+        from faceapp.io.landmarks import read_landmarks
+
+        if self.target is None or self.template is None:
+            return False
+        if path is None:
+            path = choose_landmark_file(self, save=False, start=self.target.path.parent)
+            if path is None:
+                return False
+        try:
+            landmarks = read_landmarks(path, known_names=self.template.landmark_names)
+        except FaceappError as error:
+            self.show_error("Cannot load landmarks", error_text(error))
+            return False
+        confidence = None
+        if landmarks.confidence is not None:
+            sources = landmarks.sources or ("",) * len(landmarks)
+            confidence = {n: float(c) for n, c, s in zip(landmarks.names, landmarks.confidence, sources) if s != "user"}
+        self.project.landmarks.set_all(landmarks.as_dict(), confidence, label="load landmarks")
+        self.statusBar().showMessage(f"Loaded {len(landmarks)} landmarks from {Path(path).name}", 5000)
+        return True
+
+    def save_landmarks(self, path=None) -> Path | None:
+        from faceapp.gui.landmark_panel import choose_landmark_file
+        from faceapp.io.landmarks import write_landmarks
+
+        if path is None:
+            start = self.target.path.with_suffix(".landmarks.json") if self.target is not None else None
+            path = choose_landmark_file(self, save=True, start=start)
+            if path is None:
+                return None
+        try:
+            written = write_landmarks(path, self.project.landmark_set())
+        except (FaceappError, OSError) as error:
+            self.show_error("Cannot save landmarks", error_text(error))
+            return None
+        self.statusBar().showMessage(f"Saved {len(self.project.landmarks.placed())} landmarks to {Path(path).name}", 5000)
+        return written
 
     # ------------------------------------------------------------------ opening files
     def choose_file(self) -> None:
         """File > Open: ask for a file, then open it."""
         start = self.recent_files()[0] if self.recent_files() else str(Path.home())
-        path, _ = QFileDialog.getOpenFileName(self, "Open target", str(Path(start).parent), MESH_FILE_FILTER)
+        path, _ = QFileDialog.getOpenFileName(self, "Open target or project", str(Path(start).parent), MESH_FILE_FILTER)
         if path:
             self.open_file(path)
 
     def open_file(self, path) -> bool:
-        """Load ``path`` as the target and show it; on bad input show why and keep the window.
-
-        Returns True when the file was opened.
-        """
-        from faceapp.pipeline.target import load_target
+        """Open ``path``: a project (.faceapp) or a target mesh / point cloud; on bad input show why
+        and keep the window as it was. Returns True when the file was opened."""
+        from faceapp.io.project import PROJECT_SUFFIX
 
         path = Path(path)
+        if path.suffix.lower() == PROJECT_SUFFIX:
+            return self.open_project(path)
+        target = self._load_target(path)
+        if target is None:
+            return False
+        from faceapp.io.project import target_reference
+
+        self.project.set_target(target_reference(path))
+        self._show_new_target(target)
+        return True
+
+    def _load_target(self, path: Path):
+        """The pipeline Target of ``path``, or None after showing why it cannot be read."""
+        from faceapp.pipeline.target import load_target
+
         self.statusBar().showMessage(f"Opening {path.name}...")
         QApplication.setOverrideCursor(Qt.CursorShape.WaitCursor)
         try:
@@ -354,19 +915,34 @@ class MainWindow(QMainWindow):
         if message is not None:
             self.statusBar().showMessage(f"Could not open {path.name}", 5000)
             self.show_error("Cannot open file", message)
-            return False
+            return None
+        return target
+
+    def _show_new_target(self, target) -> None:
+        """Show a freshly loaded target (its landmarks and fit are the project's)."""
+        path = target.path
+        self.timeline.pause()
         self.target = target
         self.target_axes = None
+        self.transfer = self.animator = None
+        self.display = "neutral"
         self._show_counts(target)
+        self.scene.set_target(target.mesh)
         self.show_template_action.setEnabled(True)
+        self.show_template_action.blockSignals(True)
         self.show_template_action.setChecked(False)
+        self.show_template_action.blockSignals(False)
+        self._place_template()
         self.show_target()
         self._remember_recent(path)
-        self.setWindowTitle(f"{path.name} - faceapp")
         note = f" ({len(target.warnings)} warnings)" if target.warnings else ""
         self.statusBar().showMessage(f"Opened {path.name}{note}", 5000)
         self._describe_in_background(target)
-        return True
+        if self.project.results is not None:
+            self.start_transfer()
+        self.maps_panel.apply()
+        self._sync_interaction()
+        self.update_steps()
 
     def _describe_in_background(self, target) -> None:
         """Count parts and holes and estimate which way the target faces, in a worker thread;
@@ -375,42 +951,39 @@ class MainWindow(QMainWindow):
 
         for key in ("parts", "holes", "facing"):
             self.target_labels[key].setText("...")
-        self.busy_bar.setVisible(True)
-        self.busy_bar.setToolTip("Describing the target: parts, holes, which way it faces")
-        worker = create_worker(lambda: (target_summary(target), target_orientation(target)),
-                               _start_thread=False)
-        worker.returned.connect(lambda result: self._on_described(target, *result))
-        worker.errored.connect(lambda error: self._on_described(target, None, None, error))
-        worker.finished.connect(lambda: self._on_worker_finished(worker))
-        worker.finished.connect(lambda: RUNNING_WORKERS.discard(worker))
-        RUNNING_WORKERS.add(worker)
-        self._describe_worker = worker
-        worker.start()
+        self.set_busy("describe", "Describing the target: parts, holes, which way it faces")
+        self._describe_worker = start_worker(
+            lambda: (target_summary(target), target_orientation(target)),
+            on_return=lambda result: self._on_described(target, *result),
+            on_error=lambda error: self._on_described(target, None, None, error),
+            on_finish=lambda: self._on_describe_finished(target))
 
     def _on_described(self, target, summary, orientation, error=None) -> None:
-        if target is not self.target or self._closed:  # another file was opened meanwhile
+        if target is not self.target or self.closed:  # another file was opened meanwhile
             return
         if error is not None:
-            self.statusBar().showMessage(f"Could not describe {target.path.name}: "
-                                         f"{type(error).__name__}: {' '.join(str(error).split())}", 10000)
+            self.statusBar().showMessage(f"Could not describe {target.path.name}: {error_text(error)}", 10000)
         for key in ("parts", "holes"):
             self.target_labels[key].setText(str(summary[key]) if summary is not None else "?")
         if orientation is None:
             self.target_labels["facing"].setText("unknown")
             return
         self.target_axes = (orientation.up_axis, orientation.forward_axis)
+        self.scene.axes = tuple(np.array(AXIS_VECTORS[a]) for a in self.target_axes)
         self.target_labels["facing"].setText(f"{orientation.forward_axis}, up {orientation.up_axis}")
         self.target_labels["facing"].setToolTip(
             f"Estimated from the shape: forward confidence {orientation.forward_confidence:.2f}, "
             f"up confidence {orientation.up_confidence:.2f}")
-        if not self.show_template_action.isChecked():
+        if self.scene.template_mode != "hidden" and self.project.results is None:
+            self._place_template()
+            self.scene.update_template(render=False)
+        if self.showing_target:
             self.reset_camera()
 
-    def _on_worker_finished(self, worker) -> None:
-        if worker is self._describe_worker:
+    def _on_describe_finished(self, target) -> None:
+        if target is self.target or self.target is None:
             self._describe_worker = None
-            if not self._closed:
-                self.busy_bar.setVisible(False)
+        self.set_busy("describe", None)
 
     def _show_counts(self, target) -> None:
         """What is known at once: file, kind, counts, size (parts and holes follow, see
@@ -423,6 +996,161 @@ class MainWindow(QMainWindow):
             self.target_labels[key].setText(value)
         self.target_labels["file"].setToolTip(str(target.path))
 
+    # ------------------------------------------------------------------ projects
+    def open_project(self, path, target_path=None) -> bool:
+        """Open a project file: its target, landmarks, parameters, fit and clips."""
+        from faceapp.session.project import read_project_data
+
+        path = Path(path)
+        if not self.confirm_discard("open another project"):
+            return False
+        try:
+            data = read_project_data(path, target_path=target_path)
+        except ProjectTargetError as error:
+            located = self._locate_target(error)
+            return self.open_project(path, target_path=located) if located is not None else False
+        except FaceappError as error:
+            self.show_error("Cannot open project", error_text(error))
+            return False
+        target = None
+        if data.target is not None:
+            target = self._load_target(data.target.path)
+            if target is None:
+                return False
+        self.timeline.pause()
+        self._loading_project = True
+        try:
+            self.project.adopt(data, path)
+        except FaceappError as error:
+            self.show_error("Cannot open project", error_text(error))
+            return False
+        finally:
+            self._loading_project = False
+        self.fit_panel.show_options()
+        self.timeline_bar.fill_clips()
+        self.timeline.set_frame(self.project.frame)
+        self.maps_panel.fill_shapes()
+        if target is not None:
+            self._show_new_target(target)
+        else:
+            self.target = None
+            self.scene.set_target(None)
+            self.show_template_face()
+        self._remember_recent(path)
+        warnings = self.project.warnings
+        if warnings:
+            self.statusBar().showMessage(warnings[0], 10000)
+            QMessageBox.warning(self, "Project opened with warnings", "\n".join(warnings))
+        self.update_steps()
+        return True
+
+    def _locate_target(self, error) -> Path | None:
+        box = QMessageBox(QMessageBox.Icon.Warning, "Target not found", error_text(error), parent=self)
+        locate = box.addButton("Locate...", QMessageBox.ButtonRole.AcceptRole)
+        box.addButton(QMessageBox.StandardButton.Cancel)
+        box.exec()
+        if box.clickedButton() is not locate:
+            return None
+        path, _ = QFileDialog.getOpenFileName(self, "Locate the target", str(Path.home()), MESH_FILE_FILTER)
+        return Path(path) if path else None
+
+    def save_project(self, path=None, ask: bool = False) -> Path | None:
+        """File > Save project (Ctrl+S): to its file, or ask where the first time; None if cancelled or failed."""
+        from faceapp.io.project import PROJECT_SUFFIX
+        from faceapp.session.project import discard_recovery
+
+        if path is None and (ask or self.project.path is None):
+            start = self.project.path or (self.target.path.with_suffix(PROJECT_SUFFIX) if self.target else Path.home())
+            chosen, _ = QFileDialog.getSaveFileName(self, "Save project", str(start), PROJECT_FILE_FILTER)
+            if not chosen:
+                return None
+            path = Path(chosen)
+        try:
+            written = self.project.save(path)
+        except (FaceappError, OSError) as error:
+            self.show_error("Cannot save project", error_text(error))
+            return None
+        discard_recovery(self.recovery_dir)
+        self._remember_recent(written)
+        self.statusBar().showMessage(f"Saved {written.name}", 5000)
+        self.update_steps()
+        return written
+
+    def autosave(self) -> Path | None:
+        """Write the recovery file when there are changes since the last save or autosave."""
+        if not self.project.needs_autosave():
+            return None
+        try:
+            path = self.project.write_recovery(self.recovery_dir)
+        except (FaceappError, OSError) as error:
+            self.statusBar().showMessage(f"Autosave failed: {error_text(error)}", 8000)
+            return None
+        self.statusBar().showMessage("Autosaved", 2000)
+        return path
+
+    def offer_recovery(self) -> bool:
+        """At start: offer back the work an earlier faceapp left unsaved (its autosave)."""
+        from faceapp.io.project import remove_project_files
+        from faceapp.session.project import recovery_candidates
+
+        candidates = recovery_candidates(self.recovery_dir)
+        if not candidates:
+            return False
+        file, info = candidates[0]
+        what = Path(info["recovery_of"]).name if info.get("recovery_of") else (info.get("target") or "an untitled project")
+        answer = QMessageBox.question(
+            self, "Recover unsaved work",
+            f"faceapp ended without saving {what} (autosaved {info.get('autosaved') or 'earlier'}). Recover it?",
+            QMessageBox.StandardButton.Yes | QMessageBox.StandardButton.No, QMessageBox.StandardButton.Yes)
+        recovered = False
+        if answer == QMessageBox.StandardButton.Yes:
+            recovered = self.open_project(file)
+        if recovered or answer == QMessageBox.StandardButton.No:
+            for other, _ in candidates:
+                remove_project_files(other)
+        if recovered:
+            self.statusBar().showMessage(f"Recovered {what}: save it to keep it", 10000)
+            self.update_steps()
+        return recovered
+
+    def confirm_discard(self, doing: str = "close") -> bool:
+        """Ask about unsaved changes: True to go on (saved or discarded), False to stay."""
+        if not self.project.dirty:
+            return True
+        box = QMessageBox(QMessageBox.Icon.Question, "Unsaved changes",
+                          f"{self.project.name} has unsaved changes. Save them before you {doing}?", parent=self)
+        box.setObjectName("unsaved-changes")
+        box.setStandardButtons(QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard
+                               | QMessageBox.StandardButton.Cancel)
+        box.setDefaultButton(QMessageBox.StandardButton.Save)
+        answer = box.exec()
+        if answer == QMessageBox.StandardButton.Save:
+            return self.save_project() is not None
+        return answer == QMessageBox.StandardButton.Discard
+
+    # ------------------------------------------------------------------ export
+    def default_export_folder(self) -> Path | None:
+        if self.project.path is not None:
+            return self.project.path.with_name(self.project.path.stem + "-export")
+        if self.target is not None:
+            return self.target.path.with_name(self.target.path.stem + "-export")
+        return None
+
+    def open_export_dialog(self):
+        """The Export dialog (non-modal; returned for tests)."""
+        from faceapp.gui.export_dialog import ExportDialog
+
+        reason = self.step_blocker("export")
+        if reason is not None:
+            self.show_error("Nothing to export yet", reason)
+            return None
+        dialog = ExportDialog(self)
+        dialog.setModal(False)
+        dialog.show()
+        self.export_dialog = dialog
+        return dialog
+
+    # ------------------------------------------------------------------ messages
     def show_error(self, title: str, message: str) -> None:
         """Show a one-line error; the window stays up."""
         QMessageBox.critical(self, title, message)
@@ -436,16 +1164,15 @@ class MainWindow(QMainWindow):
             "Source face and expressions: ICT-FaceKit, USC Institute for Creative Technologies "
             "(MIT licence).<br>Demo target: Demosthenes by ryanfb (CC BY 4.0).")
 
-    # ------------------------------------------------------------------ events
-    def _on_step_changed(self, current, _previous) -> None:
-        if current is None:
-            return
-        key = current.data(Qt.ItemDataRole.UserRole)
-        panel = self.panels.get(key)
-        if panel is not None:
-            self.step_panels.setCurrentWidget(panel)
-            self.step_dock.setWindowTitle(current.text().split(maxsplit=1)[-1])
+    def on_fit_finished(self) -> None:
+        self.update_steps()
 
+    def show_fit_or_placement(self) -> None:
+        """After a cancelled or failed fit: back to the last fit, or the landmark placement."""
+        self._place_template()
+        self.scene.update_template()
+
+    # ------------------------------------------------------------------ events
     def dragEnterEvent(self, event) -> None:
         if event.mimeData().hasUrls() and any(url.isLocalFile() for url in event.mimeData().urls()):
             event.acceptProposedAction()
@@ -457,11 +1184,21 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, lambda: self.open_file(files[0]))
 
     def closeEvent(self, event) -> None:
-        self._closed = True
-        if self._describe_worker is not None:
-            self._describe_worker.quit()
+        from faceapp.session.project import discard_recovery
+
+        if not self.closed and not self.confirm_discard("close"):
+            event.ignore()
+            return
+        self.closed = True
+        self.autosave_timer.stop()
+        self.timeline_bar.stop()
+        for worker in (self._describe_worker, self.fit_panel.worker):
+            if worker is not None:
+                worker.quit()
+        discard_recovery(self.recovery_dir)
         settings = self._settings()
         settings.setValue("window/geometry", self.saveGeometry())
         settings.setValue("window/state", self.saveState())
+        self.landmark_panel.close_view()
         self.viewport.close()
         super().closeEvent(event)

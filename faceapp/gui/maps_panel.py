@@ -207,6 +207,8 @@ class MapsPanel(QWidget):
         if key == "fit_template" and self.project.results is not None:
             window.scene.set_template_vertices(self.project.results.conformed, "dense", render=False)
         values, face_size, what = self.map_values(key)
+        if where == "target" and (window.scene.target is None or len(values) != window.scene.target.n_vertices):
+            return  # a map of another target (a project being opened): shown once it is
         units = self.units_combo.currentData()
         if units == "fraction":
             values = 100.0 * values / face_size

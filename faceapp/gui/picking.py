@@ -61,56 +61,61 @@ def world_to_widget(plotter, points) -> np.ndarray:
 
 
 class SurfacePicker:
-    """Picks the target under a widget position: ``pick(x, y) -> (3,) point or None``."""
+    """Picks the target under a widget position: ``pick(x, y) -> (3,) point or None``.
 
-    def __init__(self, plotter):
+    scene : the :class:`faceapp.gui.scene.Scene` whose target actor (re-created when a colour
+            map changes) and points are picked
+    """
+
+    def __init__(self, plotter, scene):
         self.plotter = plotter
+        self.scene = scene
         self._picker = vtkCellPicker()
         self._picker.SetTolerance(1e-6)
         self._picker.PickFromListOn()
         self._locator = None
         self._actor = None
-        self._points = None  # (n, 3) for point clouds
 
-    def set_target(self, actor, vertices: np.ndarray, is_points: bool) -> None:
-        """Pick on ``actor`` (a surface) or among ``vertices`` (a point cloud)."""
-        self._actor = actor
-        self._picker.InitializePickList()
-        self._picker.RemoveAllLocators()
-        self._locator = None
-        self._points = np.asarray(vertices, dtype=np.float64) if is_points else None
-        if actor is not None and not is_points:
-            self._picker.AddPickList(actor)
-
-    def _ensure_locator(self) -> None:
-        """The locator is built on the dataset the actor draws (available after a render)."""
-        if self._locator is not None or self._actor is None:
-            return
-        dataset = self._actor.GetMapper().GetInput()
-        if dataset is None or dataset.GetNumberOfCells() == 0:
-            return
-        locator = vtkStaticCellLocator()
-        locator.SetDataSet(dataset)
-        locator.BuildLocator()
-        self._picker.AddLocator(locator)
-        self._locator = locator
+    def _prepare(self):
+        """Point the VTK picker at the scene's current target actor (with a cell locator built on
+        the dataset the actor draws, available after the first render)."""
+        actor = self.scene.target_actor
+        if actor is not self._actor:
+            self._actor = actor
+            self._picker.InitializePickList()
+            self._picker.RemoveAllLocators()
+            self._locator = None
+            if actor is not None:
+                self._picker.AddPickList(actor)
+        if self._locator is None and actor is not None:
+            dataset = actor.GetMapper().GetInput()
+            if dataset is not None and dataset.GetNumberOfCells() > 0:
+                locator = vtkStaticCellLocator()
+                locator.SetDataSet(dataset)
+                locator.BuildLocator()
+                self._picker.AddLocator(locator)
+                self._locator = locator
+        return actor
 
     def pick(self, x: float, y: float) -> np.ndarray | None:
         """(3,) float world point of the target under widget position (x, y), or None (missed)."""
-        if self._points is not None:
-            return self._pick_point(x, y)
-        if self._actor is None:
+        target = self.scene.target
+        if target is None:
             return None
-        self._ensure_locator()
+        if target.is_points:
+            return self._pick_point(np.asarray(self.scene.target_polydata.points, dtype=np.float64), x, y)
+        actor = self._prepare()
+        if actor is None:
+            return None
         dx, dy = widget_to_display(self.plotter, x, y)
         if not self._picker.Pick(dx, dy, 0.0, self.plotter.renderer):
             return None
-        if self._picker.GetActor() is not self._actor and self._picker.GetProp3D() is not self._actor:
+        if self._picker.GetActor() is not actor:
             return None
         return np.array(self._picker.GetPickPosition(), dtype=np.float64)
 
-    def _pick_point(self, x: float, y: float) -> np.ndarray | None:
-        display = world_to_display(self.plotter, self._points)
+    def _pick_point(self, points: np.ndarray, x: float, y: float) -> np.ndarray | None:
+        display = world_to_display(self.plotter, points)
         dx, dy = widget_to_display(self.plotter, x, y)
         scale = self.plotter.devicePixelRatioF()
         near = np.hypot(display[:, 0] - dx, display[:, 1] - dy) <= POINT_PICK_PIXELS * scale
@@ -118,4 +123,4 @@ class SurfacePicker:
         if not near.any():
             return None
         candidates = np.flatnonzero(near)
-        return self._points[candidates[np.argmin(display[candidates, 2])]].copy()
+        return points[candidates[np.argmin(display[candidates, 2])]].copy()

@@ -71,10 +71,10 @@ class Scene:
         self.set_landmarks(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), None, render=False)
         if mesh is not None:
             self.target_polydata = mesh_to_polydata(mesh)
-            self._add_target_actor()
-        self._update_template(render=False)
+            self.add_target_actor()
+        self.update_template(render=False)
 
-    def _add_target_actor(self) -> None:
+    def add_target_actor(self) -> None:
         mesh, polydata = self.target, self.target_polydata
         style = dict(name="target", reset_camera=False, render=False, show_scalar_bar=False)
         where_map = self._map is not None and self._map[0] == "target"
@@ -112,7 +112,7 @@ class Scene:
         if mode not in TEMPLATE_MODES:
             raise ValueError(f"template mode must be one of {TEMPLATE_MODES}")
         self.template_mode = mode
-        self._update_template(render)
+        self.update_template(render)
 
     def set_template_placement(self, source_points, target_points, render: bool = True) -> None:
         """Place the source template in the target frame by the similarity of matching points
@@ -121,7 +121,7 @@ class Scene:
             self._template_placement = None
         else:
             self._template_placement = _similarity_matrix(np.asarray(source_points), np.asarray(target_points))
-        self._update_template(render)
+        self.update_template(render)
 
     def set_template_vertices(self, vertices, level: str = "dense", render: bool = True) -> None:
         """Overlay vertices of the template ``level`` in the target frame (None: the placed source)."""
@@ -136,7 +136,7 @@ class Scene:
             if render:
                 self.plotter.render()
             return
-        self._update_template(render)
+        self.update_template(render)
 
     @property
     def template_shown(self) -> bool:
@@ -166,7 +166,7 @@ class Scene:
         translation = centre - scale * rotation @ (0.5 * (t_low + t_high))
         return scale, rotation, translation
 
-    def _update_template(self, render: bool = True) -> None:
+    def update_template(self, render: bool = True) -> None:
         self.plotter.remove_actor("template", render=False)
         self.template_actor = None
         self._shown_level = None
@@ -235,8 +235,8 @@ class Scene:
             self.plotter.remove_scalar_bar(name, render=False)
         self._map = None if where is None else (where, np.asarray(values, dtype=np.float64), tuple(clim), title, cmap)
         if self.target is not None:
-            self._add_target_actor()
-        self._update_template(render=False)
+            self.add_target_actor()
+        self.update_template(render=False)
         actor = {"target": self.target_actor, "template": self.template_actor}.get(where)
         if where is not None and actor is not None:
             self.plotter.add_scalar_bar(title=title or " ", mapper=actor.mapper, vertical=True, n_labels=5,

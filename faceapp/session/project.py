@@ -157,7 +157,8 @@ class Project:
             if not keep_landmarks and self.landmarks.placed():
                 self.landmarks.clear()
             self.set_results(None)
-        self._touch("target")
+        # opening a file is not work to lose: only the edits that follow make the project dirty
+        self.changed.emit("target")
 
     # ------------------------------------------------------------------ options and results
     def set_options(self, options) -> None:
@@ -360,13 +361,25 @@ class Project:
         for aspect in ASPECTS:
             self.changed.emit(aspect)
 
+    def adopt(self, data, path) -> None:
+        """Become the project read from ``path`` (ProjectData): clean, unless it is an autosave,
+        which stands for unsaved work on its original project (or an untitled one)."""
+        self.apply_data(data)
+        if data.extras.get("recovery_of") is not None or "autosaved" in data.extras:
+            original = data.extras.get("recovery_of")
+            self.path = Path(original) if original else None
+            self._revision = self._saved_revision + 1
+            self._autosaved_revision = self._revision
+        else:
+            self.path = Path(path)
+            self.mark_saved()
+        self.changed.emit("path")
 
-def load_project(path, landmark_names, clips=None, target_path=None) -> Project:
-    """Open a project file.
 
-    landmark_names : the template's landmark names
-    clips          : clips to start from when the file has none (the presets)
-    target_path    : where the target is now, when the user located a moved target
+def read_project_data(path, target_path=None):
+    """Read and check a project file (:class:`faceapp.io.project.ProjectData`, warnings included).
+
+    target_path : where the target is now, when the user located a moved target
     Raises ProjectError (corrupt, newer schema...) and ProjectTargetError when the target file
     is not found; a changed target file keeps the landmarks, drops the fit and warns.
     """
@@ -390,16 +403,17 @@ def load_project(path, landmark_names, clips=None, target_path=None) -> Project:
             warnings.append(f"the target {data.target.path.name} changed since the project was saved: "
                             "check the landmarks; the fit was dropped")
             data = replace(data, results={}, results_info={})
+    return replace(data, warnings=tuple(warnings))
+
+
+def load_project(path, landmark_names, clips=None, target_path=None) -> Project:
+    """Open a project file as a new :class:`Project` (see :func:`read_project_data` for the errors).
+
+    landmark_names : the template's landmark names
+    clips          : clips to start from when the file has none (the presets)
+    """
     project = Project(landmark_names, clips)
-    project.apply_data(replace(data, warnings=tuple(warnings)))
-    if data.extras.get("recovery_of") is not None or "autosaved" in data.extras:
-        # a recovery file stands for unsaved work on its original project (or a new one)
-        original = data.extras.get("recovery_of")
-        project.path = Path(original) if original else None
-        project._revision = 1
-    else:
-        project.path = path
-        project.mark_saved()
+    project.adopt(read_project_data(path, target_path), path)
     return project
 
 
