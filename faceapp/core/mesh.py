@@ -205,14 +205,19 @@ class Mesh:
     @cached_property
     def edges(self) -> IntArray:
         """(e, 2) int: unique undirected polygon edges (sorted pairs), not triangulation diagonals."""
-        if self.is_points:
-            return np.zeros((0, 2), np.int64)
+        return self._edge_counts[0]
+
+    @cached_property
+    def _edge_counts(self) -> tuple[IntArray, IntArray]:
+        """((e, 2) unique sorted polygon edges, (e,) how many polygons use each)."""
         fv, fo = self.face_vertices, self.face_offsets
-        nxt = np.arange(1, len(fv) + 1, dtype=np.int64)
-        nxt[fo[1:] - 1] = fo[:-1]
-        pairs = np.sort(np.stack([fv, fv[nxt]], axis=1), axis=1)
+        if self.is_points:
+            return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+        following = np.arange(1, len(fv) + 1, dtype=np.int64)
+        following[fo[1:] - 1] = fo[:-1]
+        pairs = np.sort(np.stack([fv, fv[following]], axis=1), axis=1)
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        return np.unique(pairs, axis=0)
+        return np.unique(pairs, axis=0, return_counts=True)
 
     @cached_property
     def components(self) -> IntArray:
@@ -237,14 +242,8 @@ class Mesh:
     @cached_property
     def boundary_edges(self) -> IntArray:
         """(b, 2) int: polygon edges used by exactly one polygon."""
-        if self.is_points:
-            return np.zeros((0, 2), np.int64)
-        fv, fo = self.face_vertices, self.face_offsets
-        nxt = np.arange(1, len(fv) + 1, dtype=np.int64)
-        nxt[fo[1:] - 1] = fo[:-1]
-        pairs = np.sort(np.stack([fv, fv[nxt]], axis=1), axis=1)
-        unique, counts = np.unique(pairs, axis=0, return_counts=True)
-        return unique[counts == 1]
+        edges, counts = self._edge_counts
+        return edges[counts == 1]
 
     @cached_property
     def boundary_loops(self) -> list[IntArray]:
