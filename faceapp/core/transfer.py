@@ -76,7 +76,7 @@ class TransferOptions:
         system instead of mapping each vertex's deviation directly.
     """
 
-    rim_weight: float = 1.0
+    rim_weight: float = 10.0
     rim_anchor: str = "copy"
     localmap_regularization: float = 10.0
     localmap_prior: str = "affine"
