@@ -103,7 +103,7 @@ class RegistrationOptions:
     workers            : threads for closest-point queries (-1: all cores)
     """
 
-    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 20, 10),
+    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 5), (300, 60, 5), (100, 40, 10), (20, 20, 10),
                                                           (5, 10, 10), (2, 5, 10), (1, 5, 15))
     dense_schedule: tuple[ScheduleStep, ...] = _schedule((2, 5, 6), (1, 5, 10))
     smoothness: str = "bending"
@@ -496,10 +496,12 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
     no_data = np.zeros(fit.n, bool)
     adjacency = None
     repair_round = 0
+    last_count = np.inf
     for _ in range(options.fold_repairs):
         flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
-        if not flipped.any() or not schedule:
-            break
+        if not flipped.any() or not schedule or flipped.sum() >= last_count:
+            break                                                   # none left, or the last round did not help
+        last_count = int(flipped.sum())
         if adjacency is None:
             adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()          # vertex-vertex (and self) adjacency
         bad = np.zeros(fit.n)
