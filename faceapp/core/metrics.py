@@ -32,13 +32,25 @@ def error_summary(errors, size: float) -> dict:
     return {"mean": float(e.mean() / size), "p95": float(np.percentile(e, 95) / size), "max": float(e.max() / size)}
 
 
-def template_to_target_errors(vertices, target_index) -> FloatArray:
-    """(n,) float: distance of every conformed template vertex to the target surface.
+def template_to_target_errors(vertices, target_index) -> tuple[FloatArray, BoolArray]:
+    """Distance of every conformed template vertex to the target surface, and which are covered.
+
+    For a point cloud the distance is to the plane of the nearest point (its estimated normal),
+    so the cloud's sampling density does not count as fitting error. A vertex is *covered* when
+    its closest target point is not on the target's open boundary (the template may extend past
+    a scan's edge; those vertices hang over it and are no fitting error).
 
     vertices     : (n, 3) float conformed template
     target_index : faceapp.core.correspondence.SurfaceIndex of the target
+    returns      : ((n,) float distances, (n,) bool covered)
     """
-    return target_index.distances(as_finite_points(vertices, "vertices"))
+    v = as_finite_points(vertices, "vertices")
+    matches = target_index.closest(v)
+    if target_index.is_points:
+        errors = np.abs(np.einsum("ij,ij->i", v - matches.points, matches.normals))
+    else:
+        errors = matches.distances
+    return errors, ~matches.on_boundary
 
 
 def target_to_template_errors(target_points, vertices, triangles) -> tuple[FloatArray, BoolArray]:

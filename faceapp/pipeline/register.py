@@ -167,17 +167,11 @@ def _mesh_of(target):
 
 
 def template_to_target(vertices: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex distance of the conformed template to the target and whether it is covered.
+    """Per-vertex distance of the conformed template to the target and whether it is covered
+    (:func:`faceapp.core.metrics.template_to_target_errors`)."""
+    from faceapp.core.metrics import template_to_target_errors
 
-    For a point cloud the distance is to the plane of the nearest point (its estimated normal),
-    so the cloud's sampling density does not count as fitting error.
-    """
-    matches = index.closest(vertices)
-    if index.is_points:
-        errors = np.abs(np.einsum("ij,ij->i", vertices - matches.points, matches.normals))
-    else:
-        errors = matches.distances
-    return errors, ~matches.on_boundary
+    return template_to_target_errors(vertices, index)
 
 
 def register_target(target, landmarks, options=None, template=None, *, load_seconds: float = 0.0,
