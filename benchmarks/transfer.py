@@ -13,7 +13,8 @@ For every method and case, over the 55 source shapes:
             after the movement mapping (``map``);
 - ``p95``/``p99`` of |error| divided by the shape's largest true displacement (mapped);
 - ``blink`` the lid gap left by eyeBlink_L/R as a fraction of the neutral gap (conformed
-            template; mean of both eyes);
+            template; mean of both eyes), as transferred and (``closed``) after the pipeline's
+            lid-closure correction;
 - times: per shape after the factorisation, and the movement map's construction (whole
   target; ``benchmarks/transfer.py --timing`` measures 55 shapes onto a 50k target).
 
@@ -41,6 +42,7 @@ from faceapp.core import quality  # noqa: E402
 from faceapp.core.mapping import mesh_movement_map  # noqa: E402
 from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E402
 from faceapp.io.template import load_template  # noqa: E402
+from faceapp.pipeline.transfer import lid_closure  # noqa: E402
 
 #: method label -> (transfer method, options)
 METHOD_VARIANTS = {
@@ -199,7 +201,7 @@ def main(argv=None) -> int:
     case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
     rows = []
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
-          f"{'blink':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}", flush=True)
+          f"{'blink':>6s} {'closed':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}", flush=True)
     for case_name in case_names:
         case = gt.make_case(case_name, template)
         truth = Truth(case, template, source, ict)
@@ -218,27 +220,30 @@ def main(argv=None) -> int:
             mapped = movement.apply(deviations)[:, truth.face]
             rel_map, p95, p99 = relative_errors(mapped, truth.target)
             blink = blink_remaining(conformed, deviations, level, names)
+            closed = deviations.copy()
+            lid_closure(closed, names, conformed, template, case.face_size)
+            blink_closed = blink_remaining(conformed, closed, level, names)
             row = {"case": case_name, "group": group_of(case_name), "method": label, "rel_tpl": rel_tpl.mean(),
                    "rel_map": rel_map.mean(), "p95": p95.mean(), "p99": p99.mean(), "p99_max": p99.max(),
-                   "blink": blink, "per_shape": per_shape,
+                   "blink": blink, "blink_closed": blink_closed, "per_shape": per_shape,
                    "map_s": map_seconds, "vertices": case.mesh.n_vertices, "registration_s": reg_seconds}
             rows.append(row)
             print(f"{case_name:24s} {label:14s} {row['rel_tpl']:8.4f} {row['rel_map']:8.4f} {row['p95']:8.4f} "
-                  f"{row['p99']:8.4f} {blink:6.3f} {1000 * per_shape:9.2f} {map_seconds:7.2f} "
+                  f"{row['p99']:8.4f} {blink:6.3f} {blink_closed:6.3f} {1000 * per_shape:9.2f} {map_seconds:7.2f} "
                   f"{case.mesh.n_vertices:7d}", flush=True)
     print()
     print("summary (mean over the cases of each group; rel = relative error of the mapped target)")
     print(f"{'group':20s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p99 map':>8s} {'p99 worst':>9s} "
-          f"{'blink':>6s}")
+          f"{'blink':>6s} {'closed':>6s}")
     for group, title in GROUPS.items():
         for label in methods:
             sel = [r for r in rows if r["group"] == group and r["method"] == label]
             if not sel:
                 continue
-            mean = {k: float(np.mean([r[k] for r in sel])) for k in ("rel_tpl", "rel_map", "p99", "blink")}
+            mean = {k: float(np.mean([r[k] for r in sel])) for k in ("rel_tpl", "rel_map", "p99", "blink", "blink_closed")}
             worst = max(r["p99_max"] for r in sel)
             print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
-                  f"{worst:9.4f} {mean['blink']:6.3f}")
+                  f"{worst:9.4f} {mean['blink']:6.3f} {mean['blink_closed']:6.3f}")
     return 0
 
 
