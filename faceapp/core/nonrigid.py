@@ -103,7 +103,7 @@ class RegistrationOptions:
     workers            : threads for closest-point queries (-1: all cores)
     """
 
-    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 5), (300, 60, 5), (100, 40, 10), (20, 20, 10),
+    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 20, 10),
                                                           (5, 10, 10), (2, 5, 10), (1, 5, 15))
     dense_schedule: tuple[ScheduleStep, ...] = _schedule((2, 5, 6), (1, 5, 10))
     smoothness: str = "bending"
@@ -488,30 +488,30 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
     two rings around, make the smoothness there 10 times stiffer (100, 1000 on later rounds) and
     the landmarks there as much weaker, and rerun the schedule's last step, at most
     ``options.fold_repairs`` times. (Measured: removes folds driven by matches, e.g. at the eye
-    corners of a noisy cloud; not all folds at the tight lip-corner roll of sculpted busts.)"""
+    corners of a noisy cloud; not all folds at the tight lip-corner roll of sculpted busts. A round
+    that does not reduce the count is discarded: the result is the fit before it.)"""
     from faceapp.core.metrics import flipped_triangle_mask
 
     x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
                                                     face_size, clock, target_curvature)
     no_data = np.zeros(fit.n, bool)
     adjacency = None
-    repair_round = 0
-    last_count = np.inf
-    for _ in range(options.fold_repairs):
-        flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
-        if not flipped.any() or not schedule or flipped.sum() >= last_count:
-            break                                                   # none left, or the last round did not help
-        last_count = int(flipped.sum())
+    flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
+    for repair_round in range(1, options.fold_repairs + 1):
+        if not flipped.any() or not schedule:
+            break
         if adjacency is None:
             adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()          # vertex-vertex (and self) adjacency
         bad = np.zeros(fit.n)
         bad[np.unique(fit.triangles[flipped])] = 1.0
         no_data |= (adjacency @ (adjacency @ bad)) > 0                # the triangles' vertices and 2 rings
-        repair_round += 1
-        x, iterations, residual = yield from _fit_level(fit.stiffened(no_data, 10.0 ** repair_round), x, index,
-                                                        target_landmarks, schedule[-1:], stage,
-                                                        options, face_size, clock, target_curvature,
-                                                        first_iteration=iterations, no_data=no_data)
+        x_new, iterations, residual_new = yield from _fit_level(
+            fit.stiffened(no_data, 10.0 ** repair_round), x, index, target_landmarks, schedule[-1:], stage, options,
+            face_size, clock, target_curvature, first_iteration=iterations, no_data=no_data)
+        flipped_new = flipped_triangle_mask(fit.rest, x_new, fit.triangles)
+        if flipped_new.sum() >= flipped.sum():
+            break                                                   # no better: keep the fit before this round
+        x, residual, flipped = x_new, residual_new, flipped_new
     return x, iterations, residual
 
 
