@@ -119,7 +119,7 @@ def test_a_target_that_is_not_a_face_is_flagged_failed(template, small_case):
     # a sphere of the face's size with the face's landmarks projected onto it
     centre = small_case.landmarks.mean(axis=0)
     radius = 0.6 * small_case.face_size
-    sphere = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=radius)
     vertices = sphere.vertices + centre
     directions = small_case.landmarks - centre
     on_sphere = centre + radius * directions / np.linalg.norm(directions, axis=1, keepdims=True)

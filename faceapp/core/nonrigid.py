@@ -98,6 +98,11 @@ class RegistrationOptions:
                          Measured at 0.03: p95 on faces of normal proportions 1.9-3.4% -> 1.0-2.7%,
                          but on faces stretched 30% 2.4-2.8% -> 4.2-6.0%, so off by default
                          (stylised characters differ in proportions); use it for real people
+    opening_rings      : vertices within this many edge rings of the mouth and eye openings get
+                         no data term (they follow the smoothness): the template's inner lips and
+                         lids have no counterpart on a closed-mouth scan or a sculpted bust.
+                         Measured mixed on the shared targets' flipped triangles (1-2 rings: fewer
+                         on some, more on others), so 0 by default
     fold_repairs       : after a level, while triangles are flipped, drop the matches around them
                          and rerun its last schedule step (at most this many times)
     workers            : threads for closest-point queries (-1: all cores)
@@ -123,6 +128,7 @@ class RegistrationOptions:
     dense: bool = True
     curvature_filter: bool = False
     fold_repairs: int = 2
+    opening_rings: int = 0
     similarity_membrane: float = 0.0
     workers: int = 1
 
@@ -492,16 +498,22 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
     that does not reduce the count is discarded: the result is the fit before it.)"""
     from faceapp.core.metrics import flipped_triangle_mask
 
-    x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
-                                                    face_size, clock, target_curvature)
+    adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()                  # vertex-vertex (and self) adjacency
     no_data = np.zeros(fit.n, bool)
-    adjacency = None
+    if options.opening_rings > 0:
+        near = np.zeros(fit.n)
+        for loop in getattr(fit.level, "openings", {}).values():
+            near[np.asarray(loop, dtype=np.int64)] = 1.0
+        for _ in range(options.opening_rings):
+            near = adjacency @ near
+        no_data |= near > 0
+    x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
+                                                    face_size, clock, target_curvature,
+                                                    no_data=no_data if no_data.any() else None)
     flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
     for repair_round in range(1, options.fold_repairs + 1):
         if not flipped.any() or not schedule:
             break
-        if adjacency is None:
-            adjacency = (abs(fit.g.T) @ abs(fit.g)).tocsr()          # vertex-vertex (and self) adjacency
         bad = np.zeros(fit.n)
         bad[np.unique(fit.triangles[flipped])] = 1.0
         no_data |= (adjacency @ (adjacency @ bad)) > 0                # the triangles' vertices and 2 rings
