@@ -74,6 +74,7 @@ class ScheduleTable(QTableWidget):
         self.verticalHeader().setVisible(False)
         self.setSelectionBehavior(QAbstractItemView.SelectionBehavior.SelectRows)
         self.setMaximumHeight(150)
+        self.verticalHeader().setDefaultSectionSize(22)
         self._on_change = on_change
         self._loading = False
         self.itemChanged.connect(self._changed)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import faceapp.gui  # noqa: F401
-from PySide6.QtCore import QEvent, QObject, QSize, Qt
+from PySide6.QtCore import QEvent, QObject, QSize, Qt, QTimer
 from PySide6.QtGui import QColor, QIcon, QPainter, QPen, QPixmap
 from PySide6.QtWidgets import (QFileDialog, QGridLayout, QLabel, QListWidget, QListWidgetItem,
                                QPushButton, QVBoxLayout, QWidget)
@@ -59,6 +59,7 @@ class LandmarkPanel(QWidget):
                        for state in ("placed", "check", "current")}
         self._icons["missing"] = _dot_icon(MISSING_COLOR)
         self._updating = False
+        self._shown_current = object()
         self._propose_worker = None
         layout = QVBoxLayout(self)
         self.summary = QLabel()
@@ -101,9 +102,22 @@ class LandmarkPanel(QWidget):
                                     self.clear_button, self.load_button, self.save_button)):
             buttons.addWidget(button, i // 2, i % 2)
         layout.addLayout(buttons)
-        self.editor.changed.connect(self.refresh)
-        self.editor.current_changed.connect(lambda _name: self.refresh())
+        self._refresh_pending = False
+        self.editor.changed.connect(self.schedule_refresh)
+        self.editor.current_changed.connect(lambda _name: self.schedule_refresh())
         self.refresh()
+
+    def schedule_refresh(self) -> None:
+        """Refresh once the current event is handled (a placement changes positions and the
+        current landmark: one refresh)."""
+        if not self._refresh_pending:
+            self._refresh_pending = True
+            QTimer.singleShot(0, self._refresh_now)
+
+    def _refresh_now(self) -> None:
+        if self._refresh_pending:
+            self._refresh_pending = False
+            self.refresh()
 
     # ------------------------------------------------------------------ template view
     def _build_template_view(self):
@@ -204,7 +218,9 @@ class LandmarkPanel(QWidget):
         self.remove_button.setEnabled(current is not None and editor.position(current) is not None)
         self.clear_button.setEnabled(bool(editor.placed()))
         self.save_button.setEnabled(bool(editor.placed()))
-        self._show_current_on_template(current)
+        if current != self._shown_current:
+            self._shown_current = current
+            self._show_current_on_template(current)
 
     def _on_row_changed(self, item, _previous) -> None:
         if self._updating or item is None:
@@ -280,6 +296,7 @@ class LandmarkInteraction(QObject):
                 if point is not None:
                     self._drag_position = point
                     self.window.draw_landmarks(override={self._dragging: point})
+                    self.window.render_now()
             return True
         if kind == QEvent.Type.MouseButtonRelease and event.button() == Qt.MouseButton.LeftButton:
             x, y = event.position().x(), event.position().y()
@@ -313,7 +330,8 @@ class LandmarkInteraction(QObject):
         if point is None:
             self.window.statusBar().showMessage("Missed the target: click on its surface", 3000)
             return None
-        name = editor.place(point)  # the editor's signals redraw the landmarks
+        name = editor.place(point)  # the editor's signals redraw the landmarks (one render)
+        self.window.render_now()
         self.last_click_seconds = time.perf_counter() - started
         following = editor.current
         self.window.statusBar().showMessage(

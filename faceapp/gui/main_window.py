@@ -143,6 +143,7 @@ class MainWindow(QMainWindow):
         self.display = "neutral"  # what the target shows: "neutral", "preview" (sliders) or "clip"
         self.transfer_running = False
         self._loading_project = False
+        self._render_pending = False
         self._describe_worker = None
         self._transfer_worker = None
         self._busy: dict[str, str] = {}
@@ -158,6 +159,10 @@ class MainWindow(QMainWindow):
         # pyvista.OFF_SCREEN, which QtInteractor would otherwise follow (and have no interactor).
         self.viewport = QtInteractor(self, off_screen=False)
         self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
+        # No anti-aliasing: with software OpenGL (Mesa llvmpipe, Xvfb) pyvista's default 4x MSAA
+        # made every frame of a 100k-triangle target 4x slower (measured 0.94 s -> 0.21 s on a
+        # loaded machine) and FXAA still cost half as much again; scrubbing speed matters more.
+        self.viewport.render_window.SetMultiSamples(0)
         # The keyboard belongs to the window's actions (F, W, Space, the arrows...): drop VTK's
         # one-letter interactor keys (3 = stereo, e = exit, p = pick...) and pyvista's defaults.
         self.viewport.iren.clear_key_event_callbacks()
@@ -313,6 +318,7 @@ class MainWindow(QMainWindow):
         for key, panel in self.panels.items():
             page = QScrollArea()
             page.setWidgetResizable(True)
+            page.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
             page.setWidget(panel)
             self._panel_pages[key] = page
             self.step_panels.addWidget(page)
@@ -589,7 +595,21 @@ class MainWindow(QMainWindow):
         if override:
             current_point = next(iter(override.values()))
         self.scene.set_landmarks(np.array([positions[n] for n in names]).reshape(-1, 3),
-                                 np.array(colors, dtype=np.uint8).reshape(-1, 3), current_point, render=render)
+                                 np.array(colors, dtype=np.uint8).reshape(-1, 3), current_point, render=False)
+        if render:
+            self.request_render()
+
+    def request_render(self) -> None:
+        """Render once the current event is handled (several changes in one event: one render)."""
+        if not self._render_pending:
+            self._render_pending = True
+            QTimer.singleShot(0, self.render_now)
+
+    def render_now(self) -> None:
+        """Render now if a render was requested."""
+        if self._render_pending and not self.closed:
+            self._render_pending = False
+            self.viewport.render()
 
     def _sync_interaction(self) -> None:
         """Clicks place landmarks only in the Landmarks step, on the shown target."""
@@ -672,9 +692,9 @@ class MainWindow(QMainWindow):
             return
         if aspect == "landmarks":
             self.draw_landmarks()
-            if self.project.results is None and self.scene.template_mode != "hidden":
+            if self.project.results is None and self.scene.template_mode != "hidden" and self.showing_target:
                 self._place_template()
-                self.scene.update_template()
+                self.scene.update_template(render=False)
         elif aspect == "results":
             self.transfer = self.animator = None
             self.display = "neutral"

@@ -202,8 +202,11 @@ class MapsPanel(QWidget):
             self.info.setText(reason or "")
             return
         where = MAPS[key][1]
-        window.set_template_mode("overlay" if key == "fit_template" else "beside" if key == "deviation_source"
-                                 else window.scene.template_mode, render=False)
+        # template maps are drawn on the template beside the target (overlaid, the two surfaces
+        # would hide each other): the conformed one for its fitting error, the source for deviations
+        window.scene.beside_conformed = key == "fit_template"
+        if where == "template":
+            window.set_template_mode("beside", render=False)
         if key == "fit_template" and self.project.results is not None:
             window.scene.set_template_vertices(self.project.results.conformed, "dense", render=False)
         values, face_size, what = self.map_values(key)

@@ -14,6 +14,7 @@ by the same similarity and moved sideways by the face's width). Only the GUI thr
 from __future__ import annotations
 
 import numpy as np
+from scipy import sparse
 
 import faceapp.gui  # noqa: F401
 import pyvista as pv
@@ -23,8 +24,8 @@ from faceapp.gui.viewport import SKIN_COLOR, TEMPLATE_COLOR, mesh_to_polydata
 
 TEMPLATE_MODES = ("hidden", "beside", "overlay")
 LANDMARK_COLORS = {"placed": (76, 217, 100), "check": (255, 107, 61), "current": (255, 204, 0)}
-LANDMARK_POINT_SIZE = 11.0
-CURRENT_POINT_SIZE = 17.0
+LANDMARK_POINT_SIZE = 9.0
+CURRENT_POINT_SIZE = 15.0
 MAP_NAN_COLOR = "#7a7f87"
 MAP_CMAP = "viridis"
 DEVIATION_CMAP = "magma"
@@ -58,19 +59,30 @@ class Scene:
         self.landmark_actor = None
         self.current_actor = None
         self.axes = None  # (up, forward) unit vectors of the target, once known
+        self.beside_conformed = False  # beside: the conformed template (True) or the source (False)
 
     # ------------------------------------------------------------------ target
     def set_target(self, mesh: Mesh | None) -> None:
         """Show ``mesh`` as the target (None: no target); clears landmarks, map and template overlay."""
         self.plotter.remove_actor("target", render=False)
         self.target, self.target_actor, self.target_polydata = mesh, None, None
+        self._triangles = None
         self._template_vertices = None
         self._template_placement = None
         self._map = None
         self.axes = None
         self.set_landmarks(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), None, render=False)
+        self._incidence = None
         if mesh is not None:
             self.target_polydata = mesh_to_polydata(mesh)
+            if not mesh.is_points:
+                triangles = np.asarray(mesh.triangles, dtype=np.int64)
+                self._triangles = triangles
+                self._incidence = sparse.csr_matrix(
+                    (np.ones(triangles.size), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
+                    shape=(mesh.n_vertices, len(triangles)))
+                self.target_polydata.point_data["Normals"] = self._normals(mesh.vertices)
+                self.target_polydata.point_data.active_normals_name = "Normals"
             self.add_target_actor()
         self.update_template(render=False)
 
@@ -90,8 +102,18 @@ class Scene:
             self.target_actor = self.plotter.add_mesh(polydata, style="points", point_size=4.0,
                                                       render_points_as_spheres=True, **style)
         else:
-            self.target_actor = self.plotter.add_mesh(polydata, smooth_shading=True, specular=0.25,
+            # smooth shading from the point normals the scene keeps up to date (one sparse product
+            # per frame, instead of VTK's normals filter re-running on every changed frame)
+            self.target_actor = self.plotter.add_mesh(polydata, smooth_shading=False, specular=0.25,
                                                       specular_power=20, **style)
+            self.target_actor.prop.interpolation = "gouraud"
+
+    def _normals(self, vertices) -> np.ndarray:
+        """(N, 3) float32 unit area-weighted vertex normals of the target at ``vertices``."""
+        from faceapp.core.transfer import vertex_normals_batch
+
+        return vertex_normals_batch(np.asarray(vertices, dtype=np.float64)[None], self._triangles,
+                                    self._incidence)[0].astype(np.float32)
 
     def set_target_vertices(self, vertices, render: bool = True) -> None:
         """Move the target's vertices (an expression frame); (N, 3) float in the target's order."""
@@ -99,6 +121,10 @@ class Scene:
             return
         self.target_polydata.points[:] = vertices
         self.target_polydata.points.Modified()
+        if self._incidence is not None:
+            normals = self.target_polydata.point_data["Normals"]
+            normals[:] = self._normals(vertices)
+            normals.Modified()
         self.target_polydata.Modified()
         if render:
             self.plotter.render()
@@ -189,7 +215,11 @@ class Scene:
             width = (np.asarray(self.target.bounds[1]) - np.asarray(self.target.bounds[0]))
             right = rotation[:, 0]
             offset = right * (0.5 * abs(width @ right) + 0.6 * scale * np.ptp(level.neutral[:, 0]))
-            data.points[:] = placed - offset  # beside, on the viewer's left of the target
+            shown = placed
+            if self.beside_conformed and self._template_vertices is not None and \
+                    len(self._template_vertices) == level.n_vertices:
+                shown = self._template_vertices
+            data.points[:] = shown - offset  # beside, on the viewer's left of the target
             style.update(color=TEMPLATE_COLOR, smooth_shading=True, specular=0.2)
         data.points.Modified()
         if self._map is not None and self._map[0] == "template" and len(self._map[1]) == level.n_vertices:
