@@ -105,6 +105,7 @@ def _side_errors(mapping, level, conformed, upper_ict, lower_ict):
     return int(up_wrong.sum()), int(low_wrong.sum())
 
 
+@pytest.mark.slow
 def test_no_vertex_lands_across_the_mouth_where_the_lips_touch(level):
     # ICT's lips touch; move the conformed template by 0.8% of the face size (a registration
     # error) so that plain closest points put contact vertices of one lip on the other
