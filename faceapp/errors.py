@@ -72,8 +72,16 @@ class ExportError(FaceappError):
     """An export failed (nothing partial is left behind)."""
 
 
-class ExportCancelled(ExportError):
+class Cancelled(FaceappError):
+    """The user cancelled a long job (a run, an export); nothing partial is left behind."""
+
+
+class ExportCancelled(ExportError, Cancelled):
     """The user cancelled an export (nothing partial is left behind)."""
+
+
+class JobSettingsError(FaceappError):
+    """A job's settings are unusable (unknown export, method or units, frames below 1...)."""
 
 
 class CurveError(FaceappError):

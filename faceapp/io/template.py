@@ -181,6 +181,7 @@ class Template:
     landmark_ict_vertices : (44,) int64 vertex index of each landmark on the ICT neutral
     aus                   : every AU entry
     ict_region_triangles  : (t, 3) int64 the ICT narrow-face triangulation the embeddings index
+    units                 : the length unit of the template's positions and deviations ("cm")
     """
 
     coarse: TemplateLevel
@@ -193,6 +194,7 @@ class Template:
     landmark_multi_pie: tuple[int, ...] = ()
     landmark_regions: tuple[str, ...] = ()
     folder: Path | None = None
+    units: str = "cm"
 
     @property
     def shape_names(self) -> tuple[str, ...]:
@@ -340,7 +342,8 @@ def _read_template(folder: Path) -> Template:
         raise TemplateError(f"{path}: bad upsample matrix ({error})") from None
     template = Template(coarse=levels["coarse"], dense=levels["dense"], upsample=upsample, landmark_names=names,
                         landmark_ict_vertices=_readonly(ict_vertices), aus=aus, ict_region_triangles=region,
-                        landmark_multi_pie=multi_pie, landmark_regions=regions, folder=folder)
+                        landmark_multi_pie=multi_pie, landmark_regions=regions, folder=folder,
+                        units=str(meta.get("source", {}).get("units", "cm")))
     problem = template_problem(template)
     if problem:
         raise TemplateError(f"{folder}: inconsistent template: {problem}")
