@@ -36,6 +36,14 @@ free of the target's global rotation and scale. Then:
 Every method works on deviations (displacements), never on positions, so a zero deviation
 gives exactly zero: neutral in, neutral out, to machine precision.
 
+**Expression scale.** By default the source deviations are moved into the target's frame by
+the full similarity ``s R``: expressions scale with the face (a face 10% smaller smiles 10%
+less far). That is the only correct choice when the target's units are unknown, since units
+arrive through the same ``s``. ``expression_scale=k`` replaces ``s`` by ``k`` (source length
+units -> target length units, e.g. 10 for a source in cm and a target in mm): the expressions
+keep the source's physical size on a face of any size (ICT-FaceKit adds the same expression,
+in cm, to every identity). The local map still adapts them to the face's local shape.
+
 The default method and weights were chosen on ``benchmarks/transfer.py`` (see
 ``docs/adr/0004-transfer-method.md``).
 """
@@ -237,6 +245,8 @@ class Transfer:
     triangles     : (t, 3) int
     rim           : (r,) int
     options       : the weights used
+    expression_scale : None (deviations scaled by the similarity's scale, with the face) or the
+                    source -> target length-unit factor (deviations keep their physical size)
     """
 
     method: str
@@ -246,10 +256,16 @@ class Transfer:
     triangles: IntArray
     rim: IntArray
     options: TransferOptions = field(default_factory=TransferOptions)
+    expression_scale: float | None = None
 
     @property
     def n_vertices(self) -> int:
         return int(len(self.target_neutral))
+
+    @property
+    def deviation_scale(self) -> float:
+        """The factor source deviations are scaled by on their way into the target frame."""
+        return self.similarity.scale if self.expression_scale is None else float(self.expression_scale)
 
     def apply(self, source_deviations) -> FloatArray:
         """Target deviations of every source shape.
@@ -258,7 +274,7 @@ class Transfer:
         returns           : (s, n, 3) float (or (n, 3)), in the target's frame
         """
         d, single = _batch(source_deviations, self.n_vertices)
-        aligned = d @ self.similarity.linear.T                 # the deltas in the target frame
+        aligned = self.deviation_scale * (d @ self.similarity.rotation.T)   # the deltas in the target frame
         out = getattr(self, f"_apply_{self.method}")(aligned)
         return out[0] if single else out
 
@@ -447,7 +463,7 @@ def _triangle_frames(positions, triangles) -> FloatArray:
 
 
 def prepare_transfer(method: str, source_neutral, target_neutral, triangles, rim,
-                     options: TransferOptions | None = None) -> Transfer:
+                     options: TransferOptions | None = None, expression_scale: float | None = None) -> Transfer:
     """Prepare (and factor, once) a transfer from the source template to a conformed target.
 
     method         : one of :data:`METHODS`
@@ -456,6 +472,8 @@ def prepare_transfer(method: str, source_neutral, target_neutral, triangles, rim
     triangles      : (t, 3) int the template's triangles
     rim            : (r,) int the template's outer rim vertices (soft anchors); never openings
     options        : :class:`TransferOptions` (defaults when None)
+    expression_scale : None (default: expressions scale with the face) or the factor from source
+                     to target length units (expressions keep their physical size); see the module doc
     """
     if method not in METHODS:
         raise ValueError(f"unknown transfer method {method!r}; choose one of {', '.join(METHODS)}")
@@ -469,13 +487,17 @@ def prepare_transfer(method: str, source_neutral, target_neutral, triangles, rim
     r = np.unique(np.asarray(rim, dtype=np.int64).ravel())
     if r.size == 0 or r.min() < 0 or r.max() >= len(p):
         raise ValueError(f"rim must hold at least one vertex index in [0, {len(p)})")
+    if expression_scale is not None and not (np.isfinite(expression_scale) and expression_scale > 0):
+        raise ValueError(f"expression_scale must be a positive number or None, got {expression_scale}")
     options = options or TransferOptions()
     similarity = similarity_from_points(p, q)
-    transfer = Transfer(method, similarity, similarity.apply(p), q, f, r, options)
+    transfer = Transfer(method, similarity, similarity.apply(p), q, f, r, options,
+                        None if expression_scale is None else float(expression_scale))
     return transfer.prepare()
 
 
 def transfer_deviations(method: str, source_neutral, target_neutral, triangles, rim, source_deviations,
-                        options: TransferOptions | None = None) -> FloatArray:
+                        options: TransferOptions | None = None, expression_scale: float | None = None) -> FloatArray:
     """One-shot :func:`prepare_transfer` + :meth:`Transfer.apply`: (s, n, 3) target deviations."""
-    return prepare_transfer(method, source_neutral, target_neutral, triangles, rim, options).apply(source_deviations)
+    return prepare_transfer(method, source_neutral, target_neutral, triangles, rim, options,
+                            expression_scale).apply(source_deviations)

@@ -9,6 +9,14 @@ measures the result (:func:`quality_report`). :func:`write_shapes` writes
 
 :func:`cut_openings` cuts a target whose lips or lids are fused (a scan) open along the
 conformed template's lip/lid line, so that jawOpen opens the mouth and a blink closes the eye.
+
+Expression scale (``expression_scale``): ``"face"`` (the default) scales the expressions with
+the face, so a face 10% smaller than the source smiles 10% less far; it is the only correct
+choice when the target's units are unknown (they arrive through the same scale factor).
+``"absolute"`` keeps the source's physical expression size, converting only the units: the
+target's ``units`` must be given (:data:`LENGTH_UNITS` or a number, the length of one target unit
+in metres). That is what ICT-FaceKit itself assumes (the same expression in cm on every
+identity) and what a researcher building stimuli across faces of different sizes may want.
 """
 
 from __future__ import annotations
@@ -32,6 +40,52 @@ FUSED_COVERAGE = 0.5
 FUSED_EDGES = 3
 #: target vertices within this fraction of the face size of an opening's corner are not cut
 CORNER_RADIUS = 0.02
+#: how expressions are sized on the target (see the module docstring)
+EXPRESSION_SCALES = ("face", "absolute")
+#: length units by name, in metres
+LENGTH_UNITS = {"mm": 0.001, "cm": 0.01, "m": 1.0, "in": 0.0254}
+
+
+def unit_length(units) -> float:
+    """The length of one unit in metres: a :data:`LENGTH_UNITS` name or a positive number (metres).
+
+    JobSettingsError for anything else.
+    """
+    from faceapp.errors import JobSettingsError
+
+    if isinstance(units, str):
+        key = units.strip().lower()
+        if key in LENGTH_UNITS:
+            return LENGTH_UNITS[key]
+        try:
+            value = float(key)
+        except ValueError:
+            raise JobSettingsError(f"unknown units {units!r}: use {', '.join(LENGTH_UNITS)} or the length of one "
+                                   "unit in metres (e.g. 0.001)") from None
+    else:
+        try:
+            value = float(units)
+        except (TypeError, ValueError):
+            raise JobSettingsError(f"units must be {', '.join(LENGTH_UNITS)} or a number, got {units!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise JobSettingsError(f"units must be a positive length in metres, got {units!r}")
+    return value
+
+
+def expression_scale_factor(expression_scale: str, units, template) -> float | None:
+    """The source -> target deviation factor for ``expression_scale`` ("face": None, i.e. the
+    face's own scale; "absolute": the unit conversion from the template's units to ``units``)."""
+    from faceapp.errors import JobSettingsError
+
+    if expression_scale not in EXPRESSION_SCALES:
+        raise JobSettingsError(f"expression scale must be one of {', '.join(EXPRESSION_SCALES)}, "
+                               f"got {expression_scale!r}")
+    if expression_scale == "face":
+        return None
+    if units is None:
+        raise JobSettingsError("the absolute expression scale needs the target's units "
+                               f"({', '.join(LENGTH_UNITS)} or the length of one unit in metres)")
+    return unit_length(getattr(template, "units", "cm")) / unit_length(units)
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,6 +101,9 @@ class TargetTransfer:
     conformed       : (n, 3) float the conformed template the deltas were transferred to
     quality         : the quality report (JSON-ready), or {} when not computed
     timings_s       : {"transfer", "mapping", "quality"} seconds
+    transfer        : the prepared :class:`faceapp.core.transfer.Transfer` (direct animation
+                      transfers every frame with it)
+    expression      : {"scale": "face" | "absolute", "units", "factor", "face_scale"}
     """
 
     method: str
@@ -58,6 +115,8 @@ class TargetTransfer:
     conformed: np.ndarray
     quality: dict = field(default_factory=dict)
     timings_s: dict = field(default_factory=dict)
+    transfer: object = None
+    expression: dict = field(default_factory=dict)
 
     def delta(self, name: str) -> np.ndarray:
         """(N, 3) float32: the target deviation of one shape or AU."""
@@ -67,7 +126,19 @@ class TargetTransfer:
         """The ``transfer`` section of report.json."""
         return {"method": self.method, "level": LEVEL, "shape_count": len(self.names),
                 "source_shapes": self.kinds.count("shape"), "aus": self.kinds.count("au"),
-                "target_vertices": int(self.target_deltas.shape[1])}
+                "target_vertices": int(self.target_deltas.shape[1]),
+                "expression_scale": dict(self.expression)}
+
+    def frame_transfer(self):
+        """``source (n, 3) -> target (N, 3)``: one source frame transferred and mapped (direct
+        animation). The lid-closure correction of the blinks is not applied to it."""
+        if self.transfer is None:
+            raise ValueError("this TargetTransfer holds no prepared transfer")
+
+        def transfer_frame(source_frame):
+            return self.movement.apply(self.transfer.apply(source_frame))
+
+        return transfer_frame
 
 
 def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
@@ -85,7 +156,8 @@ def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[t
 
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
-                       close_lids: bool = True) -> TargetTransfer:
+                       close_lids: bool = True, expression_scale: str = "face", units=None,
+                       cancel=None) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
 
     target      : the user's target mesh or point cloud (its own topology and order)
@@ -94,33 +166,51 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     face_size   : the target's face size (landmark bounding-box diagonal)
     method      : a :data:`faceapp.core.transfer.METHODS` name (default: the benchmark's choice)
     close_lids  : make each blink close its eye on this face (:func:`lid_closure`)
+    expression_scale : "face" (default) or "absolute" with ``units`` (see the module docstring)
+    units       : the target's length unit (:func:`unit_length`), needed by "absolute"
+    cancel      : ``cancel() -> bool``, polled between the steps (raises faceapp.errors.Cancelled)
     """
     from faceapp.core.mapping import mesh_movement_map
     from faceapp.core.transfer import DEFAULT_METHOD, prepare_transfer
 
     method = method or DEFAULT_METHOD
+    factor = expression_scale_factor(expression_scale, units, template)
     lvl = template.level(LEVEL)
     conformed = np.asarray(conformed, dtype=np.float64)
     names, kinds, source = source_deviations(template, LEVEL, aus)
+    _check_cancelled(cancel)
     t0 = time.perf_counter()
-    transfer = prepare_transfer(method, lvl.neutral, conformed, lvl.triangles, lvl.rim, options)
+    transfer = prepare_transfer(method, lvl.neutral, conformed, lvl.triangles, lvl.rim, options, factor)
     template_deltas = transfer.apply(source)
+    _check_cancelled(cancel)
     closure = lid_closure(template_deltas, names, conformed, template, face_size) if close_lids else {}
     t1 = time.perf_counter()
+    _check_cancelled(cancel)
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral,
                                  face_size=face_size, options=mapping_options)
     target_deltas = movement.apply(template_deltas).astype(np.float32)
     t2 = time.perf_counter()
+    expression = {"scale": expression_scale, "units": None if units is None else units,
+                  "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
-                            conformed, timings_s={"transfer": t1 - t0, "mapping": t2 - t1})
+                            conformed, timings_s={"transfer": t1 - t0, "mapping": t2 - t1}, transfer=transfer,
+                            expression=expression)
     if quality:
+        _check_cancelled(cancel)
         report = quality_report(target, conformed, template, result, face_size)
         result.quality.update(report)
         result.timings_s["quality"] = time.perf_counter() - t2
     if closure:
         result.quality["lid_closure"] = closure
     return result
+
+
+def _check_cancelled(cancel) -> None:
+    from faceapp.errors import Cancelled
+
+    if cancel is not None and cancel():
+        raise Cancelled("cancelled")
 
 
 #: the blink of each eye, and how far (fraction of the eye's width) its closure correction reaches

@@ -1,8 +1,8 @@
 """``faceapp demo [--headless] [--out DIR]``: the whole job on the bundled demo target.
 
 With a display and without ``--headless`` it opens the desktop application on the demo
-target; otherwise it runs the headless pipeline (:mod:`faceapp.pipeline.demo`) and writes
-its outputs, with ``report.json``, to DIR.
+target; otherwise it runs the headless job (:mod:`faceapp.pipeline.demo`: every export, with
+``report.json``) into DIR.
 """
 
 from __future__ import annotations
@@ -31,6 +31,6 @@ def run(args) -> int:
         return run_gui(demo_target_path())
     if not args.headless:
         print("faceapp: no display: running the demo headless", file=sys.stderr)
-    demo = run_demo(args.out, progress=lambda text: print(text, file=sys.stderr))
+    demo = run_demo(args.out, progress=lambda text: print(text, file=sys.stderr, flush=True))
     print(demo.report_path)
     return 0
