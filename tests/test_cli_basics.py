@@ -64,33 +64,43 @@ def test_gui_without_a_display_fails_with_a_reason():
 
 @pytest.mark.slow
 def test_headless_demo_runs_the_whole_job(tmp_path):
-    """`faceapp demo --headless` (with a display present: the flag alone keeps the GUI shut)."""
+    """`faceapp demo --headless` (with a display present: the flag alone keeps the GUI shut)
+    runs the job on the bundled target with its landmark file and writes every export."""
+    from faceapp.io.export_video import read_video_properties
+    from faceapp.pipeline.job import STAGES
     from tests.tools.gltf_validator import assert_valid_gltf
 
     out = tmp_path / "demo out"
-    result = faceapp("demo", "--headless", "--out", str(out), timeout=600)
+    result = faceapp("demo", "--headless", "--out", str(out), timeout=900)
     assert result.returncode == 0, result.stderr
     report_path = out / "report.json"
     assert result.stdout.strip() == str(report_path)
     report = json.loads(report_path.read_text())
-    assert report["format"] == "faceapp-demo-report" and report["version"] == 1
-    assert [stage["name"] for stage in report["stages"]][:6] == \
-        ["template", "target", "landmarks", "register", "transfer", "export"]
+    assert report["format"] == "faceapp-job-report" and report["version"] == 1
+    assert [stage["name"] for stage in report["stages"]] == list(STAGES)
+    assert "ryanfb" in report["demo"]["attribution"] and "CC BY 4.0" in report["demo"]["attribution"]
     assert report["template"]["landmarks"] == 44
     target = report["target"]
     assert (target["file"], target["kind"], target["vertices"], target["faces"]) == \
         ("demosthenes.obj", "triangles", 8394, 16719)
     assert target["parts"] == 1 and target["holes"] == 1  # the open base of the bust
-    assert report["landmarks"]["count"] == 44
+    assert report["landmarks"]["count"] == 44 and report["landmarks"]["source"] == "file"
     assert report["registration"]["status"] == "ok", report["registration"]
     assert report["registration"]["fit_error"]["p95"] < 0.05  # fraction of the face size
     assert report["transfer"]["shape_count"] >= 55 + 29
+    assert report["transfer"]["cut_openings"]["mouth"]["cut_vertices"] > 0  # the scan's fused lips
     for name, relative in report["outputs"].items():
         for path in [relative] if isinstance(relative, str) else relative:
             assert (out / path).exists(), f"{name}: {path} is missing"
     assert (out / "registration" / "conformed.ply").is_file()
     assert (out / "shapes" / "jawOpen.ply").is_file() and (out / "shapes" / "AU12.ply").is_file()
     assert_valid_gltf(out / report["outputs"]["glb"][0])
+    clips = report["export"]["clips"]
+    assert set(clips) == {"happiness", "surprise", "fear", "disgust", "anger", "sadness"}
+    for clip, timing in clips.items():
+        assert read_video_properties(out / "video" / f"{clip}.mp4") == (timing["frames"], timing["fps"])
+        assert len(list((out / "frames" / clip).glob("frame_*.obj"))) == timing["frames"]
+        assert (out / "curves" / f"{clip}.csv").is_file()
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
 
 

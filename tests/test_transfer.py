@@ -153,3 +153,26 @@ def test_directed_edges_are_the_one_rings():
     edges = directed_edges(triangles, 4)
     pairs = {tuple(e) for e in edges}
     assert pairs == {(0, 1), (1, 0), (1, 2), (2, 1), (0, 2), (2, 0), (2, 3), (3, 2), (0, 3), (3, 0)}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_absolute_expression_scale_keeps_the_physical_size(case, method):
+    # a face 20% smaller than the source, in mm (source cm): "face" scales the expressions with
+    # the face (0.8 * 10), the absolute scale keeps the source's size in the target's units (10)
+    rot = _rotation([0.2, 1, -0.4], 25)
+    target = case.neutral @ (8.0 * rot).T + [1.0, 2.0, 3.0]
+    face = transfer_deviations(method, case.neutral, target, case.triangles, case.rim, case.deviations)
+    absolute = prepare_transfer(method, case.neutral, target, case.triangles, case.rim, expression_scale=10.0)
+    assert absolute.deviation_scale == 10.0
+    assert prepare_transfer(method, case.neutral, target, case.triangles, case.rim).deviation_scale == \
+        pytest.approx(8.0)
+    out = absolute.apply(case.deviations)
+    bound = {"copy": 1e-9, "localmap": 1e-9, "paper": 0.25, "sumner": 0.25}[method]
+    assert relative_errors(out, case.deviations @ (10.0 * rot).T)[0].mean() <= bound
+    # the two differ by the face's scale only (exactly for the linear methods)
+    if method in ("copy", "localmap"):
+        assert np.abs(out - face * (10.0 / 8.0)).max() <= 1e-9 * np.abs(out).max()
+    assert np.abs(absolute.apply(np.zeros((1, case.n, 3)))).max() == 0.0
+    for bad in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError):
+            prepare_transfer(method, case.neutral, target, case.triangles, case.rim, expression_scale=bad)

@@ -162,8 +162,12 @@ def _originals(mesh, cut):
 def test_run_command_offers_the_transfer_methods():
     from faceapp.cli.commands import run
     from faceapp.core import transfer
+    from faceapp.pipeline import job
+    from faceapp.pipeline import transfer as pipeline_transfer
 
     assert run.METHODS == transfer.METHODS and run.DEFAULT_METHOD == transfer.DEFAULT_METHOD
+    assert run.EXPORTS == job.EXPORTS
+    assert run.EXPRESSION_SCALES == pipeline_transfer.EXPRESSION_SCALES
 
 
 @pytest.mark.slow
@@ -209,3 +213,30 @@ def test_blinks_close_eyes_more_open_than_the_source(template, face_size):
     assert np.abs(closed.delta("jawOpen") - plain.delta("jawOpen")).max() == 0
     flips = closed.quality["flipped_triangles"]["on_face_per_shape"].get("eyeBlink_L", 0)
     assert flips <= plain.quality["flipped_triangles"]["on_face_per_shape"].get("eyeBlink_L", 0) + 5
+
+
+def test_expression_scale_absolute_converts_units_only(template):
+    """A face 10% smaller than the template, in millimetres: "face" shrinks the expressions with
+    it, "absolute" keeps the source's size (only cm -> mm); units in any spelling."""
+    from faceapp.errors import JobSettingsError
+    from faceapp.pipeline.transfer import unit_length
+
+    level = template.dense
+    scaled = np.asarray(level.neutral) * 9.0                       # cm -> mm, and 10% smaller
+    target = Mesh.from_triangles(scaled, level.triangles)
+    size = float(np.linalg.norm(np.ptp(level.landmark_positions(), axis=0))) * 9.0
+    jaw = np.asarray(level.deviation("jawOpen"), dtype=np.float64)
+    common = dict(face_size=size, method="copy", aus=False, quality=False, close_lids=False)
+    face = transfer_to_target(target, scaled, template, **common)
+    assert np.abs(face.delta("jawOpen") - 9.0 * jaw).max() <= 1e-4 * 9.0 * np.abs(jaw).max()
+    for units in ("mm", "MM", 0.001, "0.001"):
+        absolute = transfer_to_target(target, scaled, template, expression_scale="absolute", units=units, **common)
+        assert np.abs(absolute.delta("jawOpen") - 10.0 * jaw).max() <= 1e-4 * 10.0 * np.abs(jaw).max()
+        assert absolute.report()["expression_scale"]["factor"] == pytest.approx(10.0)
+        assert absolute.report()["expression_scale"]["face_scale"] == pytest.approx(9.0)
+    assert unit_length("in") == 0.0254 and unit_length("cm") == 0.01
+    for bad in ("furlong", "-1", 0, None, "nan"):
+        with pytest.raises(JobSettingsError):
+            unit_length(bad)
+    with pytest.raises(JobSettingsError, match="units"):
+        transfer_to_target(target, scaled, template, expression_scale="absolute", **common)
