@@ -101,7 +101,8 @@ class DialogAnswer:
 
 def new_window(qtbot, tmp_path) -> MainWindow:
     win = MainWindow(recovery_dir=tmp_path / "recovery")
-    qtbot.addWidget(win)
+    # a failed test must not leave a dirty window whose close would wait for an answer
+    qtbot.addWidget(win, before_close_func=lambda w: w.project.mark_saved())
     win.resize(1380, 860)
     win.show()
     qtbot.waitExposed(win)
@@ -518,7 +519,7 @@ def test_unsaved_changes_prompt_on_close(qtbot, tmp_path, target_file):
     win = new_window(qtbot, tmp_path)
     assert win.open_file(target_file("suzanne"))
     win.project.landmarks.place([0.0, 0.0, 1.0])
-    assert win.project.dirty and win.windowTitle().startswith("suzanne *")
+    assert win.project.dirty and win.windowTitle().startswith("suzanne.obj *")
     with DialogAnswer(QMessageBox.StandardButton.Cancel) as answers:
         win.close()
     assert win.isVisible() and answers.texts and "unsaved changes" in answers.texts[0]

@@ -128,6 +128,7 @@ class FitPanel(QWidget):
         self._pending_step = None
         self._loading = False
         self._editing = False
+        self._outcome = ""  # how the last run ended when it did not finish ("Cancelled...")
         layout = QVBoxLayout(self)
         self.status = QLabel()
         self.status.setObjectName("fit-status")
@@ -272,6 +273,8 @@ class FitPanel(QWidget):
         if aspect == "options" and not self._editing:
             self.show_options()
         if aspect in ("landmarks", "target", "results", "options"):
+            if aspect != "options" and not self.running:
+                self._outcome = ""
             self.refresh()
 
     # ------------------------------------------------------------------ availability
@@ -300,6 +303,8 @@ class FitPanel(QWidget):
             return
         if reason is not None:
             self.status.setText(reason)
+        elif self._outcome:
+            self.status.setText(self._outcome)
         elif self.project.results is not None:
             self.status.setText("Fitted. Run again after changing landmarks or parameters.")
         else:
@@ -346,6 +351,7 @@ class FitPanel(QWidget):
         window = self.window
         landmarks = self.project.landmark_set()
         self.steps_seen = self.frames_drawn = 0
+        self._outcome = ""
         self._total = self.total_iterations()
         self.progress.setValue(0)
         self.status.setText("Fitting... (Cancel stops at the next iteration)")
@@ -403,14 +409,17 @@ class FitPanel(QWidget):
     def _on_error(self, error) -> None:
         if self._stale():
             return
-        self.status.setText("The fit failed.")
+        self._outcome = "The fit failed: " + error_text(error)
+        self.status.setText(self._outcome)
         self.window.show_error("Fit failed", error_text(error))
         self.window.show_fit_or_placement()
 
     def _on_abort(self) -> None:
         if self._stale():
             return
-        self.status.setText("Cancelled.")
+        self._outcome = ("Cancelled: the last finished fit is kept." if self.project.results is not None
+                         else "Cancelled.")
+        self.status.setText(self._outcome)
         self.iteration_label.setText(self.iteration_label.text() + " (cancelled)")
         self.window.statusBar().showMessage("Fit cancelled", 5000)
         self.window.show_fit_or_placement()

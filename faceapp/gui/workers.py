@@ -30,7 +30,8 @@ def start_worker(function: Callable, *args, on_return=None, on_error=None, on_yi
     called on the GUI thread. A generator function yields to ``on_yield`` and can be stopped
     with ``worker.quit()`` (then ``on_abort``, not ``on_return``, is called).
     """
-    worker = create_worker(function, *args, _start_thread=False, **kwargs)
+    # with an error handler, superqt must not also re-raise the error in the GUI thread
+    worker = create_worker(function, *args, _start_thread=False, _ignore_errors=on_error is not None, **kwargs)
     if on_return is not None:
         worker.returned.connect(on_return)
     if on_error is not None:
