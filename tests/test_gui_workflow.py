@@ -135,6 +135,7 @@ def face_size(points: dict) -> float:
 
 
 # ---------------------------------------------------------------------------------- landmarking
+@pytest.mark.slow
 def test_place_all_landmarks_by_clicking_then_undo_redo_drag_save_reload(qtbot, tmp_path, target_file, shots):
     win = new_window(qtbot, tmp_path)
     try:
@@ -257,6 +258,37 @@ def test_point_clouds_are_picked_by_their_nearest_point(qtbot, tmp_path, make_fi
         close_window(win)
 
 
+@pytest.mark.slow
+def test_propose_landmarks_runs_in_the_background_and_is_one_undo_step(qtbot, tmp_path, target_file):
+    win = new_window(qtbot, tmp_path)
+    try:
+        assert win.open_file(target_file("male-head"))
+        win.select_step("landmarks")
+        ticks = []
+        timer = QTimer()
+        timer.timeout.connect(lambda: ticks.append(1))
+        timer.start(25)
+        win.propose_action.trigger()
+        assert "propose" in win._busy and win.busy_bar.isVisible()
+        wait_until(lambda: "propose" not in win._busy, timeout=300)
+        timer.stop()
+        editor = win.project.landmarks
+        assert editor.complete, win.statusBar().currentMessage()
+        assert ticks, "the window froze during the proposal"
+        truth = hand_checked("male-head")
+        size = face_size(truth)
+        errors = [np.linalg.norm(editor.position(n) - truth[n]) / size for n in editor.names]
+        assert np.median(errors) < 0.03, "the proposal is far from the hand-checked landmarks"
+        confidences = [editor.confidence(n) for n in editor.names]
+        assert all(c is not None and 0 <= c <= 1 for c in confidences)
+        shown = win.landmark_panel.list.item(0).text()
+        assert f"{confidences[0]:.2f}" in shown  # the list shows each proposed landmark's confidence
+        editor.undo()
+        assert editor.placed() == []
+    finally:
+        close_window(win)
+
+
 # ---------------------------------------------------------------------------------- fit and after
 @pytest.fixture(scope="module")
 def fitted(qapp, tmp_path_factory, shared_data):
@@ -295,6 +327,7 @@ def fitted(qapp, tmp_path_factory, shared_data):
     close_window(win)
 
 
+@pytest.mark.slow
 def test_fit_frames_reach_the_viewport_and_the_window_stays_responsive(fitted, shots):
     win, info = fitted
     results = win.project.results
@@ -327,6 +360,7 @@ def test_cancel_stops_the_fit_at_the_next_iteration(fitted):
     assert win.fit_panel.run_button.isEnabled()
 
 
+@pytest.mark.slow
 def test_colour_maps_switch_with_scalar_bar_units_and_range(fitted, shots):
     win, _ = fitted
     win.select_step("maps")
@@ -357,6 +391,7 @@ def test_colour_maps_switch_with_scalar_bar_units_and_range(fitted, shots):
     assert not win.viewport.scalar_bars
 
 
+@pytest.mark.slow
 def test_au_sliders_preview_on_the_target(fitted, shots):
     win, _ = fitted
     win.select_step("expressions")
@@ -375,6 +410,7 @@ def test_au_sliders_preview_on_the_target(fitted, shots):
     np.testing.assert_allclose(np.asarray(win.target_polydata.points), neutral, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_timeline_scrub_play_and_curve_editing(fitted, qtbot, shots):
     win, _ = fitted
     win.select_step("animate")
@@ -440,6 +476,7 @@ def test_timeline_scrub_play_and_curve_editing(fitted, qtbot, shots):
     assert win.project.clips["happiness"].curves["AU12"] == before
 
 
+@pytest.mark.slow
 def test_export_a_glb_through_the_dialog_matches_the_cli_path(fitted, tmp_path):
     from tools.gltf_validator import assert_valid_gltf
 
@@ -493,6 +530,7 @@ def test_export_cancel_and_failure_leave_nothing(fitted, tmp_path):
     dialog.close()
 
 
+@pytest.mark.slow
 def test_project_round_trip_keeps_the_fit_and_the_curves(fitted, qtbot, tmp_path):
     from faceapp.core.curves import AUCurve
 

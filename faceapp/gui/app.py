@@ -55,6 +55,8 @@ def run_gui(path=None) -> int:
     window.show()
     if path is not None:
         QTimer.singleShot(0, lambda: window.open_file(path))
+    else:
+        QTimer.singleShot(0, window.offer_recovery)  # work an earlier session left unsaved
     code = int(app.exec())
     QThreadPool.globalInstance().waitForDone(30000)  # let background workers finish their step
     return code

@@ -71,6 +71,7 @@ class LandmarkPanel(QWidget):
             layout.addWidget(self.template_view, 0)
         self.hint = QLabel()
         self.hint.setWordWrap(True)
+        self.hint.setMinimumHeight(48)
         self.hint.setObjectName("landmark-hint")
         layout.addWidget(self.hint)
         self.list = QListWidget()

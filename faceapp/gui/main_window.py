@@ -47,6 +47,8 @@ AUTOSAVE_MS = 30_000
 AXIS_VECTORS = {"+X": (1.0, 0.0, 0.0), "-X": (-1.0, 0.0, 0.0), "+Y": (0.0, 1.0, 0.0),
                 "-Y": (0.0, -1.0, 0.0), "+Z": (0.0, 0.0, 1.0), "-Z": (0.0, 0.0, -1.0)}
 UNAVAILABLE_COLOR = QColor("#8a9099")
+#: the steps that show the landmarks on the target
+LANDMARK_STEPS = ("target", "landmarks", "fit")
 
 
 @dataclass(frozen=True)
@@ -581,6 +583,11 @@ class MainWindow(QMainWindow):
         if not self.showing_target:
             return
         editor = self.project.landmarks
+        if self.current_step() not in LANDMARK_STEPS:  # expressions move the face, not the landmarks
+            self.scene.set_landmarks(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), None, render=False)
+            if render:
+                self.request_render()
+            return
         names = editor.placed()
         positions = {n: editor.position(n) for n in names}
         positions.update(override or {})
@@ -680,6 +687,7 @@ class MainWindow(QMainWindow):
         if page is not None:
             self.step_panels.setCurrentWidget(page)
             self.step_dock.setWindowTitle(current.text().split(maxsplit=1)[-1])
+        self.draw_landmarks()
         if key == "expressions":
             self.show_preview()
         elif key == "animate":

@@ -79,7 +79,7 @@ class Scene:
                 triangles = np.asarray(mesh.triangles, dtype=np.int64)
                 self._triangles = triangles
                 self._incidence = sparse.csr_matrix(
-                    (np.ones(triangles.size), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
+                    (np.ones(triangles.size, np.float32), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
                     shape=(mesh.n_vertices, len(triangles)))
                 self.target_polydata.point_data["Normals"] = self._normals(mesh.vertices)
                 self.target_polydata.point_data.active_normals_name = "Normals"
@@ -109,11 +109,24 @@ class Scene:
             self.target_actor.prop.interpolation = "gouraud"
 
     def _normals(self, vertices) -> np.ndarray:
-        """(N, 3) float32 unit area-weighted vertex normals of the target at ``vertices``."""
-        from faceapp.core.transfer import vertex_normals_batch
+        """(N, 3) float32 unit area-weighted vertex normals of the target at ``vertices``.
 
-        return vertex_normals_batch(np.asarray(vertices, dtype=np.float64)[None], self._triangles,
-                                    self._incidence)[0].astype(np.float32)
+        For display only, so in float32 (half the memory traffic of
+        :func:`faceapp.core.transfer.vertex_normals_batch`, which this matches to float32
+        precision): triangle cross products, summed per vertex by the incidence matrix.
+        """
+        v = np.asarray(vertices, dtype=np.float32)
+        f = self._triangles
+        a = v[f[:, 0]]
+        e1 = v[f[:, 1]] - a
+        e2 = v[f[:, 2]] - a
+        cross = np.empty_like(e1)
+        cross[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+        cross[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+        cross[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        normals = self._incidence @ cross
+        length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
+        return (normals / np.where(length > 0, length, 1.0)).astype(np.float32, copy=False)
 
     def set_target_vertices(self, vertices, render: bool = True) -> None:
         """Move the target's vertices (an expression frame); (N, 3) float in the target's order."""
