@@ -199,6 +199,17 @@ def test_place_all_landmarks_by_clicking_then_undo_redo_drag_save_reload(qtbot, 
         editor.undo()  # one undo step per drag
         np.testing.assert_array_equal(editor.position("nose_tip"), start)
 
+        # mirror aid: a removed left landmark comes back from its right partner, on the surface
+        editor.remove("mouth_corner_L")
+        assert editor.current == "mouth_corner_L"
+        win.mirror_action.trigger()
+        mirrored = editor.position("mouth_corner_L")
+        assert mirrored is not None
+        assert np.linalg.norm(mirrored - truth["mouth_corner_L"]) < 0.05 * size
+        assert win.surface_index().distances(mirrored[None])[0] < 1e-6 * size
+        editor.undo()
+        editor.undo()
+
         # Delete removes the current landmark
         editor.select("chin")
         qtbot.keyClick(win.viewport, Qt.Key.Key_Delete)
@@ -268,10 +279,12 @@ def test_propose_landmarks_runs_in_the_background_and_is_one_undo_step(qtbot, tm
         timer = QTimer()
         timer.timeout.connect(lambda: ticks.append(1))
         timer.start(25)
-        win.propose_action.trigger()
-        assert "propose" in win._busy and win.busy_bar.isVisible()
-        wait_until(lambda: "propose" not in win._busy, timeout=300)
+        with DialogAnswer() as answers:  # an error dialog must fail the test, not hang it
+            win.propose_action.trigger()
+            assert "propose" in win._busy and win.busy_bar.isVisible()
+            wait_until(lambda: "propose" not in win._busy, timeout=300)
         timer.stop()
+        assert not answers.texts, answers.texts
         editor = win.project.landmarks
         assert editor.complete, win.statusBar().currentMessage()
         assert ticks, "the window froze during the proposal"
@@ -281,6 +294,7 @@ def test_propose_landmarks_runs_in_the_background_and_is_one_undo_step(qtbot, tm
         assert np.median(errors) < 0.03, "the proposal is far from the hand-checked landmarks"
         confidences = [editor.confidence(n) for n in editor.names]
         assert all(c is not None and 0 <= c <= 1 for c in confidences)
+        QTest.qWait(50)  # the list refreshes once the event is handled
         shown = win.landmark_panel.list.item(0).text()
         assert f"{confidences[0]:.2f}" in shown  # the list shows each proposed landmark's confidence
         editor.undo()

@@ -828,8 +828,9 @@ class MainWindow(QMainWindow):
         self.statusBar().showMessage(f"Placed {name} by mirroring its partner", 4000)
 
     def propose_landmarks(self) -> None:
-        """Run the automatic landmark proposal in the background; the result is one undo step."""
-        from faceapp.pipeline.propose import propose_landmarks
+        """Run the automatic landmark proposal in the background (a child process, see
+        :mod:`faceapp.gui.proposal`); the result is one undo step."""
+        from faceapp.gui.proposal import propose_in_child_process
 
         target = self.target
         if target is None or self.template is None or "propose" in self._busy:
@@ -857,7 +858,7 @@ class MainWindow(QMainWindow):
             if not self.closed:
                 self.update_steps()
 
-        start_worker(propose_landmarks, target.mesh, on_return=done, on_error=failed, on_finish=finished)
+        start_worker(propose_in_child_process, target.path, on_return=done, on_error=failed, on_finish=finished)
 
     def load_landmarks(self, path=None) -> bool:
         from faceapp.gui.landmark_panel import choose_landmark_file
