@@ -3,18 +3,31 @@
     python benchmarks/landmarks.py            # ICT ground-truth cases + every shared target
     python benchmarks/landmarks.py --quick    # the quick ground-truth subset only
     python benchmarks/landmarks.py --cases remesh20k_B points_A --no-targets
+    python benchmarks/landmarks.py --fit      # + registration with the proposal vs the truth
+    python benchmarks/landmarks.py --path detector   # the detector alone (no fit check)
+    python benchmarks/landmarks.py --path geometry   # the geometric fallback alone (no detector)
 
 Ground truth: the registration benchmark's ICT identity cases (``benchmarks/ground_truth.py``:
 re-meshed heads, noisy point clouds with outliers, other units, orientations, stretches),
 whose true 44 landmarks are the identity's vertices at the template's ICT landmark vertices;
-and every shared target with a hand-checked landmark file ``tests/data/landmarks/<folder>.json``
-(targets without one are listed with their time and confidence only).
+plus two partial clouds made here (the front half of a face only, and a face seen from one
+side); and every shared target with a hand-checked landmark file
+``tests/data/landmarks/<folder>.json``.
 
 Errors are distances to the true landmark as a fraction of the face size (the diagonal of
 the true 44 landmarks' bounding box). "flag-miss" counts landmarks worse than 10% of the face
-size whose confidence is not below 0.5 (the goal is zero). Times are the proposal alone
-(rendering, detection, back-projection; the target already loaded), measured after one
-warm-up proposal so the one-off EGL/model start-up (reported separately) is not in them.
+size whose confidence is not below 0.5 (the goal is zero). "path" counts the landmarks' sources
+(d: detector, d+f: detector+fit, f: fit); "fit score" is the template fit's
+:func:`faceapp.core.landmark_fit.fit_score` (x100; lower is a closer, less deformed fit). Times are the whole proposal (rendering, detection,
+back-projection, the template fit; the target loaded, its closest-point index built inside),
+measured after one warm-up proposal so the one-off EGL/model start-up (reported separately)
+is not in them.
+
+``--fit`` registers the template (``faceapp.pipeline.register.register_target``, default
+options) with the proposed landmarks and with the true / hand-placed ones: on ground truth the
+correspondence error (dense template vertex to its true position), on the shared targets the
+fit error (mean distance of the conformed template to the target), both as fractions of the
+*true* face size so the two runs compare; goal: auto within 10% of true.
 """
 
 from __future__ import annotations
@@ -45,158 +58,215 @@ TARGETS = {  # folder -> file, kind ("human" or "stylised": the goals differ)
 }
 FLAG = 0.5
 BAD = 0.10
-
-
-def _template_like():
-    """The template when its resources exist, else a stand-in with the detector map's landmarks."""
-    from faceapp.errors import TemplateError
-
-    try:
-        from faceapp.io.template import load_template
-
-        return load_template()
-    except (ImportError, TemplateError):
-        from faceapp.io.detector import load_landmark_map
-
-        landmark_map = load_landmark_map()
-        empty = SimpleNamespace(name="coarse", ict_triangles=np.zeros(0, np.int64), ict_barycentric=np.zeros((0, 3)))
-        dense = SimpleNamespace(name="dense", ict_triangles=np.zeros(0, np.int64), ict_barycentric=np.zeros((0, 3)))
-        return SimpleNamespace(landmark_ict_vertices=landmark_map.ict_vertices, landmark_names=landmark_map.names,
-                               coarse=empty, dense=dense)
+PATHS = {"auto": {}, "detector": {"check": False}, "geometry": {"detector": False}}
 
 
 def _true_landmarks_from_file(path: Path, names) -> np.ndarray | None:
-    try:
-        from faceapp.io.landmarks import read_landmarks
-    except ImportError:
-        return None
+    from faceapp.io.landmarks import read_landmarks
+
     landmark_set = read_landmarks(path)
-    lookup = {n: i for i, n in enumerate(landmark_set.names)}
-    if not all(n in lookup for n in names):
+    if landmark_set.missing(names):
         return None
-    return np.asarray(landmark_set.positions)[[lookup[n] for n in names]]
+    return landmark_set.as_array(names)
 
 
-def _row(name, kind, errors, confidence, seconds, views, note=""):
-    if errors is None:
-        return (f"{name:28s} {kind:9s} {'-':>6s} {'-':>6s} {'-':>6s} {'-':>5s} "
-                f"{int(np.count_nonzero(confidence < FLAG)):5d} {np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
-    miss = int(np.count_nonzero((errors > BAD) & (confidence >= FLAG)))
+def partial_cloud_cases(template):
+    """Two partial point clouds of ground-truth faces: the front half (everything behind the
+    ears cut away) of face B, and face D seen from 50 degrees to its right (points whose normal
+    faces that way), 20k points each with 0.2% noise."""
+    import ground_truth
+
+    from faceapp.core.geometry import vertex_normals
+    from faceapp.core.mesh import Mesh
+
+    out = []
+    for name, face_name, keep in (("partial_front_B", "B", "front"), ("partial_side_D", "D", "side")):
+        identity = ground_truth.face(face_name)
+        head = ground_truth._head_mesh(identity.vertices)
+        truth = identity.vertices[np.asarray(template.landmark_ict_vertices)]
+        size = float(np.linalg.norm(truth.max(axis=0) - truth.min(axis=0)))
+        rng = np.random.default_rng(len(name))
+        tris = head.vertices[head.triangles]
+        area = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+        which = rng.choice(len(tris), 80_000, p=area / area.sum())
+        r1, r2 = np.sqrt(rng.random(len(which))), rng.random(len(which))
+        bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+        points = np.einsum("mk,mkd->md", bary, tris[which])
+        normals = vertex_normals(head.vertices, head.triangles)[head.triangles[which]]
+        normal = np.einsum("mk,mkd->md", bary, normals)
+        if keep == "front":
+            chosen = points[:, 2] > truth[:, 2].min() - 0.15 * size
+        else:
+            view = np.array([-np.sin(np.radians(50)), 0.0, np.cos(np.radians(50))])
+            chosen = normal @ view > 0.2
+        points = points[chosen][:20_000] + rng.normal(0, 0.002 * size, (min(20_000, int(chosen.sum())), 3))
+        out.append(SimpleNamespace(name=name, kind="points", mesh=Mesh.points(points), true_landmarks=truth,
+                                   face_size=size, description=f"partial cloud ({keep}), {len(points)} points",
+                                   true_positions=None))
+    return out
+
+
+def _row(name, kind, errors, proposal):
+    confidence = proposal.confidence
+    counts = {}
+    for source in proposal.sources:
+        counts[source] = counts.get(source, 0) + 1
+    path = " ".join(f"{ {'detector': 'd', 'detector+fit': 'd+f', 'fit': 'f'}.get(k, k)}:{v}"
+                    for k, v in sorted(counts.items()))
+    views = proposal.detection.views if proposal.detection is not None else 0
     flagged = int(np.count_nonzero(confidence < FLAG))
-    return (f"{name:28s} {kind:9s} {100 * np.median(errors):5.2f}% {100 * np.percentile(errors, 95):5.2f}% "
-            f"{100 * errors.max():5.2f}% {miss:5d} {flagged:5d} {np.median(confidence):6.2f} {seconds:6.2f} {views:5d}  {note}")
+    head = f"{name:22s} {kind:8s} "
+    score = f"{100 * proposal.fit.score:5.2f}" if proposal.fit is not None else f"{'-':>5s}"
+    tail = f"{flagged:5d} {np.median(confidence):5.2f} {proposal.seconds:5.2f} {views:5d} {score}  {path}"
+    if errors is None:
+        return head + f"{'-':>6s} {'-':>6s} {'-':>6s} {'-':>5s} " + tail
+    miss = int(np.count_nonzero((errors > BAD) & (confidence >= FLAG)))
+    return head + (f"{100 * np.median(errors):5.2f}% {100 * np.percentile(errors, 95):5.2f}% "
+                   f"{100 * errors.max():5.2f}% {miss:5d} ") + tail
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the quick ground-truth subset")
-    parser.add_argument("--cases", nargs="*", help="ground-truth case names")
+    parser.add_argument("--cases", nargs="*", help="ground-truth case names (and partial_front_B, partial_side_D)")
+    parser.add_argument("--targets", nargs="*", help="shared target folders (default: all)")
     parser.add_argument("--no-targets", action="store_true", help="skip the shared targets")
     parser.add_argument("--no-cases", action="store_true", help="skip the ground-truth cases")
+    parser.add_argument("--path", choices=tuple(PATHS), default="auto",
+                        help="auto (detector + fit check + fallback, the default), detector (no fit), "
+                             "geometry (the fallback alone)")
     parser.add_argument("--per-landmark", action="store_true", help="print the worst landmarks of each case")
     parser.add_argument("--fit", action="store_true",
-                        help="also register the template with the proposed and with the true landmarks and "
-                             "compare the correspondence error (ICT cases; slower)")
+                        help="also register with the proposed and with the true landmarks and compare")
     args = parser.parse_args(argv)
 
-    from faceapp.io.detector import load_face_landmarker
     from faceapp.io.meshes import load_mesh
+    from faceapp.io.template import load_template
     from faceapp.pipeline.propose import propose_landmarks
 
-    template = _template_like()
+    template = load_template()
     names = tuple(template.landmark_names)
+    options = PATHS[args.path]
     start = time.perf_counter()
-    load_face_landmarker()
     warm = load_mesh(shared_data_dir() / "targets" / "mediapipe-canonical" / "canonical_face_model.obj").mesh
-    propose_landmarks(warm)
-    print(f"start-up (models + first off-screen context): {time.perf_counter() - start:.2f} s")
-    header = (f"{'target':28s} {'kind':9s} {'median':>6s} {'p95':>6s} {'max':>6s} {'flag-':>5s} {'flag-':>5s} "
-              f"{'conf':>6s} {'time':>6s} {'views':>5s}")
-    print(header + "\n" + f"{'':28s} {'':9s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'ged':>5s} {'median':>6s} {'s':>6s}")
-    worst_lines = []
-    fit_lines = []
+    propose_landmarks(warm, template=template)
+    print(f"start-up (models + first off-screen context + a first proposal): {time.perf_counter() - start:.2f} s")
+    print(f"path: {args.path}")
+    print(f"{'target':22s} {'kind':8s} {'median':>6s} {'p95':>6s} {'max':>6s} {'flag-':>5s} {'flag-':>5s} "
+          f"{'conf':>5s} {'time':>5s} {'views':>5s} {'fit':>5s}  path")
+    print(f"{'':22s} {'':8s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'ged':>5s} {'med':>5s} {'s':>5s} {'':>5s} {'score':>5s}")
+    worst_lines, fit_lines = [], []
     summary: dict[str, list] = {"human": [], "stylised": []}
     times = []
+    misses = 0
+
+    def record(name, kind, group, mesh, truth, size):
+        nonlocal misses
+        try:
+            proposal = propose_landmarks(mesh, template=template, **options)
+        except Exception as error:  # noqa: BLE001 - a benchmark reports every failure
+            print(f"{name:22s} {kind:8s} FAILED {type(error).__name__}: {error}")
+            return None
+        times.append(proposal.seconds)
+        if truth is None:
+            print(_row(name, kind, None, proposal) + "  (no hand-checked file)")
+            return None
+        errors = np.linalg.norm(proposal.positions - truth, axis=1) / size
+        summary[group].append(errors)
+        misses += int(np.count_nonzero((errors > BAD) & (proposal.confidence >= FLAG)))
+        print(_row(name, kind, errors, proposal), flush=True)
+        worst = np.argsort(-errors)[:3]
+        worst_lines.append(f"{name}: " + ", ".join(
+            f"{names[i]} {100 * errors[i]:.1f}% (conf {proposal.confidence[i]:.2f}, {proposal.sources[i]})"
+            for i in worst))
+        return proposal
 
     if not args.no_cases:
         import ground_truth
 
-        for case in ground_truth.cases(quick=args.quick, template=template, names=args.cases):
-            try:
-                proposal = propose_landmarks(case.mesh)
-            except Exception as error:  # noqa: BLE001 - a benchmark reports every failure
-                print(f"{case.name:28s} FAILED {type(error).__name__}: {error}")
-                continue
-            errors = np.linalg.norm(proposal.positions - case.true_landmarks, axis=1) / case.face_size
-            times.append(proposal.seconds)
-            summary["human"].append(errors)
-            print(_row(case.name, case.kind, errors, proposal.confidence, proposal.seconds,
-                       proposal.detection.views, case.description))
-            worst = np.argsort(-errors)[:3]
-            worst_lines.append(f"{case.name}: " + ", ".join(
-                f"{names[i]} {100 * errors[i]:.1f}% (conf {proposal.confidence[i]:.2f})" for i in worst))
-            if args.fit:
-                fit_lines.append(_fit_comparison(case, template, proposal.positions))
+        wanted = args.cases
+        gt_names = [n for n in (wanted or ground_truth.case_names(args.quick)) if n in ground_truth.CASES]
+        for case in ground_truth.cases(template=template, names=gt_names):
+            proposal = record(case.name, case.kind, "human", case.mesh, case.true_landmarks, case.face_size)
+            if proposal is not None and args.fit:
+                fit_lines.append(_correspondence_line(case, template, proposal))
+        if not args.quick:
+            for case in partial_cloud_cases(template):
+                if wanted and case.name not in wanted:
+                    continue
+                record(case.name, case.kind, "human", case.mesh, case.true_landmarks, case.face_size)
 
     if not args.no_targets:
         for folder, (file_name, kind) in TARGETS.items():
+            if args.targets and folder not in args.targets:
+                continue
             path = shared_data_dir() / "targets" / folder / file_name
             if not path.exists():
                 continue
             mesh = load_mesh(path).mesh
             truth_path = ROOT / "tests" / "data" / "landmarks" / f"{folder}.json"
             truth = _true_landmarks_from_file(truth_path, names) if truth_path.exists() else None
-            try:
-                proposal = propose_landmarks(mesh)
-            except Exception as error:  # noqa: BLE001
-                print(f"{folder:28s} {kind:9s} FAILED {type(error).__name__}: {error}")
-                continue
-            times.append(proposal.seconds)
-            if truth is None:
-                print(_row(folder, kind, None, proposal.confidence, proposal.seconds, proposal.detection.views,
-                           "no hand-checked landmark file"))
-                continue
-            size = float(np.linalg.norm(truth.max(axis=0) - truth.min(axis=0)))
-            errors = np.linalg.norm(proposal.positions - truth, axis=1) / size
-            summary[kind].append(errors)
-            print(_row(folder, kind, errors, proposal.confidence, proposal.seconds, proposal.detection.views))
-            worst = np.argsort(-errors)[:3]
-            worst_lines.append(f"{folder}: " + ", ".join(
-                f"{names[i]} {100 * errors[i]:.1f}% (conf {proposal.confidence[i]:.2f})" for i in worst))
+            size = None if truth is None else float(np.linalg.norm(truth.max(axis=0) - truth.min(axis=0)))
+            proposal = record(folder, kind, kind, mesh, truth, size)
+            if proposal is not None and args.fit:
+                fit_lines.append(_fit_error_line(folder, mesh, template, proposal, truth_path, size))
 
     print()
     for kind, goal in (("human", 0.02), ("stylised", 0.05)):
         if summary[kind]:
             medians = [float(np.median(e)) for e in summary[kind]]
             print(f"{kind}: median of medians {100 * np.median(medians):.2f}% (goal <= {100 * goal:.0f}%), "
-                  f"worst median {100 * max(medians):.2f}%")
+                  f"worst median {100 * max(medians):.2f}%, worst max {100 * max(e.max() for e in summary[kind]):.2f}%")
+    print(f"landmarks worse than {100 * BAD:.0f}% and not flagged: {misses} (goal 0)")
     if times:
         print(f"time per target: median {np.median(times):.2f} s, max {max(times):.2f} s (goal <= 5 s)")
     if args.per_landmark:
         print("\nworst landmarks:")
         print("\n".join(worst_lines))
     if fit_lines:
-        print("\nregistration with proposed vs true landmarks: correspondence error (dense template vertex "
-              "to its true position), mean / p95, % of face size; goal: auto within 10% of true")
+        print("\nregistration (register_target, default options) with the proposal vs the true/hand-placed "
+              "landmarks, % of the true face size; goal: auto within 10% of true (ratio <= 1.10)")
         print("\n".join(fit_lines))
     return 0
 
 
-def _fit_comparison(case, template, proposed) -> str:
-    """One line: the registration's correspondence error with the proposed and the true landmarks."""
-    from faceapp.core import metrics
-    from faceapp.core.correspondence import SurfaceIndex
-    from faceapp.core.nonrigid import register
+def _registration(target, landmarks, template):
+    from faceapp.pipeline.register import run_registration
 
-    index = SurfaceIndex.from_mesh(case.mesh)
+    return run_registration(target, landmarks, template=template)
+
+
+def _correspondence_line(case, template, proposal) -> str:
+    """Ground truth: the correspondence error (dense vertex to its true position) with both landmark sets."""
+    from faceapp.core import metrics
+    from faceapp.core.landmarks import LandmarkSet
+
     out = {}
-    for label, landmarks in (("auto", proposed), ("true", case.true_landmarks)):
-        result = register(index, landmarks, template)
+    for label, landmarks in (("auto", proposal.landmark_set()),
+                             ("true", LandmarkSet(names=proposal.names, positions=case.true_landmarks))):
+        result = _registration(case.mesh, landmarks, template).result
         out[label] = metrics.error_summary(metrics.correspondence_errors(result.dense, case.true_positions["dense"]),
                                            case.face_size)
     ratio = out["auto"]["mean"] / out["true"]["mean"]
-    return (f"{case.name:28s} auto {100 * out['auto']['mean']:.2f} / {100 * out['auto']['p95']:.2f}   "
-            f"true {100 * out['true']['mean']:.2f} / {100 * out['true']['p95']:.2f}   auto/true mean {ratio:.2f}")
+    return (f"{case.name:22s} correspondence auto {100 * out['auto']['mean']:.2f} / p95 {100 * out['auto']['p95']:.2f}"
+            f"   true {100 * out['true']['mean']:.2f} / p95 {100 * out['true']['p95']:.2f}   ratio {ratio:.2f}")
+
+
+def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> str:
+    """Shared target: the fit error (conformed template to the target) with both landmark sets."""
+    from faceapp.io.landmarks import read_landmarks
+
+    out = {}
+    for label, landmarks in (("auto", proposal.landmark_set()), ("hand", read_landmarks(truth_path))):
+        registration = _registration(mesh, landmarks, template)
+        reg = registration.report["registration"]
+        scale = reg["face_size"] / size
+        out[label] = (reg["fit_error"]["mean"] * scale, reg["fit_error"]["p95"] * scale, reg["flipped_triangles"],
+                      reg["status"])
+    ratio = out["auto"][0] / out["hand"][0]
+    return (f"{folder:22s} fit error auto {100 * out['auto'][0]:.3f} / p95 {100 * out['auto'][1]:.2f} "
+            f"({out['auto'][2]} flips, {out['auto'][3]})   hand {100 * out['hand'][0]:.3f} / p95 "
+            f"{100 * out['hand'][1]:.2f} ({out['hand'][2]} flips, {out['hand'][3]})   ratio {ratio:.2f}")
 
 
 if __name__ == "__main__":

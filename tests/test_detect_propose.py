@@ -58,9 +58,9 @@ def test_ict_neutral_landmarks_land_on_the_true_ones(ict, template):
     from faceapp.pipeline.propose import propose_landmarks
 
     neutral, _ = ict
-    proposal = propose_landmarks(_head(neutral, neutral.vertices))
+    proposal = propose_landmarks(_head(neutral, neutral.vertices), check=False)   # the detector alone
     assert proposal.names == tuple(template.landmark_names)
-    assert set(proposal.sources) == {"detector"}
+    assert set(proposal.sources) == {"detector"} and proposal.fit is None
     errors = _errors(proposal.positions, neutral.vertices[template.landmark_ict_vertices])
     # measured: median 0.6%, max 1.2% of the face size
     assert np.median(errors) < 0.015
@@ -130,10 +130,11 @@ def test_cli_writes_a_valid_landmark_file(tmp_path, target_file, template):
     assert main(["landmarks", str(target_file("walt-head")), "--out", str(out)]) == 0
     landmarks = read_landmarks(out, known_names=template.landmark_names)
     assert landmarks.names == tuple(template.landmark_names)
-    assert landmarks.sources == ("detector",) * 44
+    assert set(landmarks.sources) <= {"detector+fit", "fit"} and "detector+fit" in landmarks.sources
     assert landmarks.confidence is not None and np.all((landmarks.confidence >= 0) & (landmarks.confidence <= 1))
     document = json.loads(out.read_text())
-    assert document["proposal"]["method"] == "mediapipe-face-mesh-views"
+    assert document["proposal"]["method"] == "mediapipe-face-mesh-views+template-fit"
+    assert document["proposal"]["flagged"] == [n for n, c in zip(landmarks.names, landmarks.confidence) if c < 0.5]
     # on the target's surface, in its own units
     from faceapp.core.correspondence import SurfaceIndex
     from faceapp.io.meshes import load_mesh
@@ -143,18 +144,40 @@ def test_cli_writes_a_valid_landmark_file(tmp_path, target_file, template):
     assert SurfaceIndex.from_mesh(mesh).distances(landmarks.positions).max() < 1e-6 * size
 
 
-def test_cli_fails_cleanly_without_a_face(tmp_path, capsys):
+def _ball(tmp_path):
     import trimesh
 
-    from faceapp.cli.main import main
     from faceapp.io.meshes import save_mesh
 
     sphere = trimesh.creation.icosphere(3)
     path = tmp_path / "ball.obj"
     save_mesh(Mesh.from_triangles(sphere.vertices, sphere.faces), path)
+    return path
+
+
+def test_cli_detector_only_fails_cleanly_without_a_face(tmp_path, capsys):
+    from faceapp.cli.main import main
+
+    path = _ball(tmp_path)
     out = tmp_path / "ball.json"
-    assert main(["landmarks", str(path), "--out", str(out)]) == 1
+    assert main(["landmarks", str(path), "--out", str(out), "--detector-only"]) == 1
     message = capsys.readouterr().err.strip()
     assert message.startswith("faceapp: error:") and "no confident face" in message
     assert "\n" not in message
     assert not out.exists()
+
+
+def test_cli_without_a_face_falls_back_and_flags_everything(tmp_path, capsys, template):
+    """No face on a ball: the geometric fallback still places the 44 (a template fitted to the
+    ball), every one flagged for checking, and says so."""
+    from faceapp.cli.main import main
+    from faceapp.io.landmarks import read_landmarks
+
+    path = _ball(tmp_path)
+    out = tmp_path / "ball.json"
+    assert main(["landmarks", str(path), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "no face detected" in printed and "check 44" in printed
+    landmarks = read_landmarks(out, known_names=template.landmark_names)
+    assert landmarks.sources == ("fit",) * 44
+    assert landmarks.confidence.max() < 0.5

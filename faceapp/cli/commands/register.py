@@ -5,9 +5,12 @@ fitting (:mod:`faceapp.pipeline.register`). Writes into DIR: ``conformed.ply`` (
 template conformed to the target, template vertex order), ``conformed_coarse.ply``,
 ``template_neutral.ply`` (the template's own neutral, same vertex order), ``fit_error.npy``
 (per conformed vertex: distance to the target, target units) and ``report.json`` (target,
-registration: iterations, fit error as fractions of face size, flipped triangles, status,
-warnings; timings). Exit code 0 also for a fit flagged ``"status": "failed"`` (the report and
-the printed summary say why); 1 for input it refuses (with the reason).
+landmarks, registration: iterations, fit error as fractions of face size, flipped triangles,
+status, warnings; timings). ``--landmarks auto`` proposes the landmarks first
+(:func:`faceapp.pipeline.propose.resolve_landmarks`); the report's ``landmarks`` then records
+the method, each landmark's source ("detector+fit", "fit") and confidence, and the flagged
+ones. Exit code 0 also for a fit flagged ``"status": "failed"`` (the report and the printed
+summary say why); 1 for input it refuses (with the reason).
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ ORDER = 40
 
 def configure(parser) -> None:
     parser.add_argument("target", metavar="TARGET", help="mesh or point cloud file")
-    parser.add_argument("--landmarks", "-l", required=True, metavar="LM.json",
-                        help="the target's 44 landmarks (faceapp landmark file)")
+    parser.add_argument("--landmarks", "-l", required=True, metavar="LM.json|auto",
+                        help="the target's 44 landmarks (faceapp landmark file), or 'auto' to propose them "
+                             "(face detector + template fit, see 'faceapp landmarks')")
     parser.add_argument("--out", "-o", required=True, metavar="DIR", help="folder to write the results into")
     parser.add_argument("--log", action="store_true", help="print one line per iteration")
     parser.add_argument("--smoothness", choices=("bending", "membrane", "edge_length"), default=None,
@@ -35,16 +39,18 @@ def run(args) -> int:
     from dataclasses import replace
 
     from faceapp.core.nonrigid import RegistrationOptions
-    from faceapp.io.landmarks import read_landmarks
     from faceapp.io.meshes import load_mesh
     from faceapp.io.template import load_template
+    from faceapp.pipeline.propose import landmark_report, resolve_landmarks
     from faceapp.pipeline.register import run_registration, write_registration
 
     started = time.perf_counter()
     template = load_template()
     loaded = load_mesh(args.target)
-    landmarks = read_landmarks(args.landmarks, known_names=template.landmark_names)
     load_seconds = time.perf_counter() - started
+    propose_started = time.perf_counter()
+    landmarks = resolve_landmarks(loaded, args.landmarks, template=template)
+    landmark_seconds = time.perf_counter() - propose_started
     options = RegistrationOptions()
     if args.smoothness:
         options = replace(options, smoothness=args.smoothness)
@@ -58,6 +64,9 @@ def run(args) -> int:
 
     registration = run_registration(loaded, landmarks, options, template, on_step=log if args.log else None,
                                     load_seconds=load_seconds, landmarks_path=args.landmarks)
+    registration.report["landmarks"].update(landmark_report(landmarks))
+    registration.report["timings_s"]["landmarks"] = landmark_seconds
+    registration.report["timings_s"]["total"] += landmark_seconds
     write_registration(args.out, registration, template)
     report = registration.report
     if args.json:
@@ -70,6 +79,11 @@ def run(args) -> int:
           f"max {100 * fit['max']:.2f}% of face size, {reg['flipped_triangles']} flipped triangles, "
           f"{t['total']:.2f} s (rigid {t['rigid']:.2f}, coarse {t['nonrigid_coarse']:.2f}, "
           f"dense {t['nonrigid_dense']:.2f})")
+    flagged = report["landmarks"]["flagged"]
+    if report["landmarks"]["method"] != "file":
+        counts = ", ".join(f"{n} {s}" for s, n in report["landmarks"].get("source_counts", {}).items())
+        print(f"landmarks proposed ({counts}) in {landmark_seconds:.1f} s"
+              + (f"; {len(flagged)} to check: {', '.join(flagged)}" if flagged else ""))
     if reg["failure"]:
         print(f"failed: {reg['failure']}")
     for warning in reg["warnings"]:
