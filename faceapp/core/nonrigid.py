@@ -43,7 +43,8 @@ from faceapp.core.geometry import vertex_normals
 from faceapp.core.rigid import Affine, Similarity, affine_icp, scaled_icp, similarity_from_points
 from faceapp.core.types import FloatArray, as_finite_points
 
-SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length")
+SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length", "none")
+TRIANGLE_PAIRS = ("edge", "vertex")
 STAGES = ("rigid", "affine", "coarse", "dense")
 
 
@@ -130,11 +131,26 @@ class RegistrationOptions:
     fold_repairs: int = 2
     opening_rings: int = 0
     similarity_membrane: float = 0.0
+    deformation_smoothness: float = 0.0
+    deformation_identity: float = 0.0
+    deformation_pairs: str = "edge"
+    rest_placement: str = "affine"
+    boundary_rows: str = "one_sided"
+    landmark_release: float = 1.0
+    confidence_floor: float = 0.1
+    boundary_rows_openings: bool = False
+    landmark_warp: float = 0.0
     workers: int = 1
 
     def __post_init__(self):
         if self.smoothness not in SMOOTHNESS_TERMS:
             raise ValueError(f"smoothness must be one of {SMOOTHNESS_TERMS}, got {self.smoothness!r}")
+        if self.deformation_pairs not in TRIANGLE_PAIRS:
+            raise ValueError(f"deformation_pairs must be one of {TRIANGLE_PAIRS}, got {self.deformation_pairs!r}")
+        if self.rest_placement not in ("affine", "similarity", "warp"):
+            raise ValueError(f"rest_placement must be 'affine' or 'similarity', got {self.rest_placement!r}")
+        if self.deformation_smoothness < 0 or self.deformation_identity < 0:
+            raise ValueError("deformation_smoothness and deformation_identity must be non-negative")
         for name in ("coarse_schedule", "dense_schedule"):
             steps = tuple(s if isinstance(s, ScheduleStep) else ScheduleStep(*s) for s in getattr(self, name))
             if name == "coarse_schedule" and not steps:
@@ -147,6 +163,12 @@ class RegistrationOptions:
             raise ValueError("normal angles must be in (0, 180] degrees")
         if self.max_distance <= 0 or self.rigid_max_distance <= 0 or self.convergence <= 0:
             raise ValueError("max_distance, rigid_max_distance and convergence must be positive")
+        if not 0 <= self.confidence_floor <= 1:
+            raise ValueError("confidence_floor must be in [0, 1]")
+        if not 0 <= self.landmark_release <= 1:
+            raise ValueError("landmark_release must be in [0, 1]")
+        if self.boundary_rows not in ("one_sided", "curve"):
+            raise ValueError(f"boundary_rows must be 'one_sided' or 'curve', got {self.boundary_rows!r}")
         if self.max_stretch < 1:
             raise ValueError("max_stretch must be at least 1")
 
@@ -200,6 +222,21 @@ class RegistrationResult:
     residual: float = 0.0
 
 
+def landmark_confidence_weights(confidence, floor: float = 0.1) -> FloatArray:
+    """(k,) float: the weight of each landmark's term given its confidence (k,) in [0, 1].
+
+    ``weight = clip(confidence, 0, 1) ** 2``, at least ``floor``: a landmark proposed with
+    confidence 0.5 pulls a quarter as hard as a sure one, and none is ignored entirely (a
+    registration needs all 44 to orient the template). NaN confidences count as 1 (unknown: as a
+    placed landmark).
+    """
+    c = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    if not 0 <= floor <= 1:
+        raise ValueError(f"floor must be in [0, 1], got {floor}")
+    c = np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), 1.0)
+    return np.maximum(c * c, floor)
+
+
 # ---------------------------------------------------------------------- operators
 def edge_operator(triangles, n_vertices: int):
     """(e, n) sparse: ``(G x)_e = x_i - x_j`` for every unique edge (i, j) of the triangles."""
@@ -224,6 +261,41 @@ def uniform_laplacian(triangles, n_vertices: int):
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     inv = sp.diags(1.0 / np.where(degree > 0, degree, 1.0))
     return (sp.identity(n_vertices, format="csr") - inv @ adjacency).tocsr()
+
+
+def boundary_aware_laplacian(laplacian, loops, mode: str = "curve"):
+    """The uniform Laplacian with the rows of boundary-loop vertices replaced.
+
+    A boundary vertex's row of :func:`uniform_laplacian` is one-sided (all its neighbours lie
+    inward), so ``|L d|^2`` holds a displacement *constant* toward the boundary. ``mode``:
+    ``"curve"`` replaces the row by the second difference along the loop,
+    ``x_i - (x_prev + x_next) / 2`` (bending along the rim only, a slope across it is free);
+    ``"drop"`` removes it (zero row).
+
+    laplacian : (n, n) sparse
+    loops     : sequences of vertex indices, each an ordered closed loop
+    """
+    import scipy.sparse as sp
+
+    if mode not in ("curve", "drop"):
+        raise ValueError(f"mode must be 'curve' or 'drop', got {mode!r}")
+    n = laplacian.shape[0]
+    on_loop = np.zeros(n, bool)
+    rows, cols, vals = [], [], []
+    for loop in loops:
+        loop = np.asarray(loop, dtype=np.int64)
+        if len(loop) < 3:
+            continue
+        on_loop[loop] = True
+        if mode == "curve":
+            rows += [loop, loop, loop]
+            cols += [loop, np.roll(loop, 1), np.roll(loop, -1)]
+            vals += [np.ones(len(loop)), -0.5 * np.ones(len(loop)), -0.5 * np.ones(len(loop))]
+    keep = sp.diags((~on_loop).astype(np.float64))
+    out = keep @ laplacian
+    if rows:
+        out = out + sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    return out.tocsr()
 
 
 def gradient_jump_operator(vertices, triangles):
@@ -272,6 +344,84 @@ def gradient_jump_operator(vertices, triangles):
     pick_vals = np.concatenate([np.repeat(weight, 3), -np.repeat(weight, 3)])
     pick = sp.csr_matrix((pick_vals, (pick_rows, pick_cols)), shape=(3 * e, 3 * t))
     return (pick @ gradient).tocsr()
+
+
+def triangle_pairs(triangles, kind: str = "edge") -> np.ndarray:
+    """(p, 2) int: pairs of triangles (i < j) sharing an edge (``"edge"``) or a vertex (``"vertex"``)."""
+    import scipy.sparse as sp
+
+    f = np.asarray(triangles, dtype=np.int64)
+    t = len(f)
+    if kind == "edge":
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        owner = np.tile(np.arange(t), 3)
+        order = np.lexsort((edges[:, 1], edges[:, 0]))
+        edges, owner = edges[order], owner[order]
+        same = (edges[1:] == edges[:-1]).all(axis=1)
+        pairs = np.sort(np.stack([owner[:-1][same], owner[1:][same]], axis=1), axis=1)
+    elif kind == "vertex":
+        n = int(f.max()) + 1 if t else 0
+        incidence = sp.csr_matrix((np.ones(3 * t), (np.repeat(np.arange(t), 3), f.ravel())), shape=(t, n))
+        shared = sp.triu(incidence @ incidence.T, k=1).tocoo()
+        pairs = np.stack([shared.row, shared.col], axis=1).astype(np.int64)
+    else:
+        raise ValueError(f"kind must be 'edge' or 'vertex', got {kind!r}")
+    return np.unique(pairs, axis=0)
+
+
+def deformation_gradient_operator(rest_vertices, triangles):
+    """(3 t, n + t) sparse: Sumner-Popovic deformation gradients of every triangle, linear in ``z``.
+
+    The unknowns are ``z = [x; w]`` ((n + t, 3)): the deformed vertices ``x`` and, per triangle, its
+    deformed *fourth vector* ``w_i`` (Sumner and Popovic 2004: the rest triangle is completed to a
+    tetrahedron by ``n_i = cross(e1, e2) / sqrt(|cross(e1, e2)|)``, a normal as long as an edge, and
+    its deformed counterpart is a free unknown). With ``V_i = [e1, e2, n_i]`` (rest edges) and
+    ``V~_i = [x_b - x_a, x_c - x_a, w_i]``, rows ``3 i .. 3 i + 2`` of ``(op @ z)`` are the rows of
+    ``T_i^T = (V~_i V_i^-1)^T`` times ``h``, the mean rest edge length, so that ``|op z - op z_rest|^2``
+    has the units of a squared length like the data term and nothing depends on the target's units.
+    Every affine map ``x = A r + b`` (with ``w_i = A n_i``) gives ``T_i = A`` on every triangle.
+
+    rest_vertices : (n, 3) float  rest shape (``T_i = I`` there, with ``w_i = n_i``)
+    triangles     : (t, 3) int
+    returns       : (operator, (t, 3) float rest fourth vectors ``n_i``, (t,) float area / mean area)
+    """
+    import scipy.sparse as sp
+
+    v = np.asarray(rest_vertices, dtype=np.float64)
+    f = np.asarray(triangles, dtype=np.int64)
+    n, t = len(v), len(f)
+    e1 = v[f[:, 1]] - v[f[:, 0]]
+    e2 = v[f[:, 2]] - v[f[:, 0]]
+    cross = np.cross(e1, e2)
+    double_area = np.linalg.norm(cross, axis=1)
+    if t and double_area.min() <= 1e-12 * double_area.mean():
+        raise ValueError("deformation gradients need non-degenerate rest triangles")
+    fourth = cross / np.sqrt(double_area)[:, None]
+    frame = np.stack([e1, e2, fourth], axis=2)                        # (t, 3, 3): columns e1, e2, n
+    m = np.transpose(np.linalg.inv(frame), (0, 2, 1))                 # V^-T: row r of T^T = sum_k m[r, k] col_k(V~)
+    mean_edge = float(np.mean(np.linalg.norm(np.concatenate([e1, e2, e2 - e1]), axis=1)))
+    m = m * mean_edge
+    rows = np.repeat(3 * np.arange(t)[:, None] + np.arange(3), 4, axis=1)            # (t*3, 4)
+    rows = rows.reshape(t, 3, 4)
+    cols = np.stack([f[:, 0], f[:, 1], f[:, 2], n + np.arange(t)], axis=1)             # (t, 4)
+    cols = np.broadcast_to(cols[:, None, :], (t, 3, 4))
+    vals = np.stack([-(m[:, :, 0] + m[:, :, 1]), m[:, :, 0], m[:, :, 1], m[:, :, 2]], axis=2)   # (t, 3, 4)
+    operator = sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * t, n + t))
+    return operator, fourth, double_area / double_area.mean()
+
+
+def pair_difference_operator(pairs, count: int, block: int = 3):
+    """(block p, block count) sparse: row block k is block ``pairs[k, 0]`` minus block ``pairs[k, 1]``."""
+    import scipy.sparse as sp
+
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    p = len(pairs)
+    offsets = np.arange(block)
+    rows = np.concatenate([(block * np.arange(p)[:, None] + offsets).ravel()] * 2)
+    cols = np.concatenate([(block * pairs[:, 0][:, None] + offsets).ravel(),
+                           (block * pairs[:, 1][:, None] + offsets).ravel()])
+    vals = np.concatenate([np.ones(block * p), -np.ones(block * p)])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(block * p, block * count))
 
 
 def landmark_operator(triangles, landmark_triangles, landmark_barycentric, n_vertices: int):
@@ -334,9 +484,17 @@ class _Factor:
 
 # ---------------------------------------------------------------------- one level
 class _LevelFit:
-    """The sparse pieces of one template level, built once per registration."""
+    """The sparse pieces of one template level, built once per registration.
 
-    def __init__(self, level, rest: FloatArray, options: RegistrationOptions, similar: FloatArray | None = None):
+    The unknowns are ``z`` ((size, 3)): the level's vertices, followed (when a deformation-gradient
+    term is used) by one fourth vector per triangle (:func:`deformation_gradient_operator`).
+    The smoothness is a sum of parts ``weight * |op z - op z_rest|^2`` (``z_rest`` the rest shape).
+
+    landmark_weights : (k,) float  per-landmark weight of the landmark term (1: full)
+    """
+
+    def __init__(self, level, rest: FloatArray, options: RegistrationOptions, similar: FloatArray | None = None,
+                 landmark_weights=None):
         import scipy.sparse as sp
 
         self.level = level
@@ -347,22 +505,103 @@ class _LevelFit:
         g, pairs = edge_operator(self.triangles, n)
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
-        # smoothness operator: rows of L (bending) or G (membrane, edge length); E_s = |op (x - rest)|^2
+        self.dynamic_edge_length = options.smoothness == "edge_length"
+        gradients = options.deformation_smoothness > 0 or options.deformation_identity > 0
+        fourth = np.zeros((0, 3))
+        if gradients:
+            gradient_op, fourth, area = deformation_gradient_operator(rest, self.triangles)
+        self.size = n + len(fourth)
+        self.rest_z = np.vstack([rest, fourth])
+
+        def pad(op):
+            if self.size == n:
+                return op.tocsr()
+            return sp.hstack([op, sp.csr_matrix((op.shape[0], self.size - n))]).tocsr()
+
+        # smoothness parts (operator, weight, static target?)
+        self.parts = []
         if options.smoothness == "bending":
-            self.operator = uniform_laplacian(self.triangles, n)
+            laplacian = uniform_laplacian(self.triangles, n)
+            if options.boundary_rows != "one_sided":
+                loops = [np.asarray(level.rim, dtype=np.int64)]
+                if options.boundary_rows_openings:
+                    loops += [np.asarray(v, dtype=np.int64) for v in level.openings.values()]
+                laplacian = boundary_aware_laplacian(laplacian, loops, options.boundary_rows)
+            self.parts.append((pad(laplacian), options.bending_factor, True))
         elif options.smoothness == "gradient":
-            self.operator = gradient_jump_operator(level.neutral, self.triangles)
-        else:
-            self.operator = g
-        self.smooth = (self.operator.T @ self.operator).tocsr()
-        self.smooth_rest = self.smooth @ rest
+            self.parts.append((pad(gradient_jump_operator(level.neutral, self.triangles)), options.bending_factor, True))
+        elif options.smoothness == "membrane":
+            self.parts.append((pad(g), 1.0, True))
+        elif options.smoothness == "edge_length":
+            self.parts.append((pad(g), 1.0, False))
+        # deformation gradients: rows weighted by the square root of the (mean) area they stand for
+        if options.deformation_smoothness > 0:
+            tri_pairs = triangle_pairs(self.triangles, options.deformation_pairs)
+            pair_area = np.repeat(np.sqrt(0.5 * (area[tri_pairs[:, 0]] + area[tri_pairs[:, 1]])), 3)
+            difference = sp.diags(pair_area) @ pair_difference_operator(tri_pairs, len(self.triangles))
+            self.parts.append(((difference @ gradient_op).tocsr(), options.deformation_smoothness, True))
+        if options.deformation_identity > 0:
+            self.parts.append(((sp.diags(np.repeat(np.sqrt(area), 3)) @ gradient_op).tocsr(),
+                               options.deformation_identity, True))
+        self._assemble_smoothness(None)
         # membrane toward the similarly placed template (local size and shape kept from the rigid stage)
-        self.membrane = (g.T @ g).tocsr()
-        self.membrane_rest = self.membrane @ (rest if similar is None else similar)
-        self.landmarks = landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric, n)
+        gram = (g.T @ g).tocsr()
+        self.membrane = gram if self.size == n else sp.block_diag(
+            [gram, sp.csr_matrix((self.size - n, self.size - n))]).tocsr()
+        self.membrane_rest = self.pad_rows((g.T @ g) @ (rest if similar is None else similar))
+        self.landmarks = pad(landmark_operator(self.triangles, level.landmark_triangles, level.landmark_barycentric,
+                                               n))
+        k = self.landmarks.shape[0]
+        weights = np.ones(k) if landmark_weights is None else np.asarray(landmark_weights, dtype=np.float64)
+        if weights.shape != (k,) or not np.isfinite(weights).all() or (weights < 0).any():
+            raise ValueError(f"landmark_weights must be {k} non-negative numbers")
+        self.landmark_scale = np.sqrt(weights)
+        self.landmarks = (sp.diags(self.landmark_scale) @ self.landmarks).tocsr()
         self.landmarks_gram = (self.landmarks.T @ self.landmarks).tocsr()
-        self.identity = sp.identity(n, format="csr")
-        self.landmark_scale = np.ones(self.landmarks.shape[0])
+
+    def pad_rows(self, values: FloatArray) -> FloatArray:
+        """(size, 3) float: per-vertex rows (n, 3) followed by zeros for the fourth vectors."""
+        if self.size == self.n:
+            return values
+        return np.vstack([values, np.zeros((self.size - self.n, values.shape[1]))])
+
+    def initial_unknowns(self, x: FloatArray) -> FloatArray:
+        """(size, 3) float: the vertices ``x`` and the fourth vectors of their triangles."""
+        if self.size == self.n:
+            return x.copy()
+        corners = x[self.triangles]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        length = np.linalg.norm(cross, axis=1, keepdims=True)
+        return np.vstack([x, cross / np.sqrt(np.where(length > 0, length, 1.0))])
+
+    def _assemble_smoothness(self, row_weights):
+        """smooth = sum_k w_k op_k^T D_k op_k (D_k = diag(row_weights[k]) or I) and its static rhs."""
+        import scipy.sparse as sp
+
+        smooth = sp.csr_matrix((self.size, self.size))
+        static = sp.csr_matrix((self.size, self.size))
+        self.edge_length_weight = 0.0
+        for k, (op, weight, is_static) in enumerate(self.parts):
+            rows = op if row_weights is None else (sp.diags(row_weights[k]) @ op)
+            gram = weight * (op.T @ rows)
+            smooth = smooth + gram
+            if is_static:
+                static = static + gram
+        self.smooth = smooth.tocsr()
+        self.smooth_rest = static @ self.rest_z
+        self.edge_rows = None if row_weights is None or not self.dynamic_edge_length else row_weights[0]
+
+    def smooth_rhs(self, x: FloatArray) -> FloatArray:
+        """(size, 3) float: the smoothness term's right-hand side at the current vertices ``x``."""
+        if not self.dynamic_edge_length:
+            return self.smooth_rest
+        direction = self.g @ x
+        length = np.linalg.norm(direction, axis=1, keepdims=True)
+        direction /= np.where(length > 0, length, 1.0)
+        target = self.rest_lengths[:, None] * direction
+        if self.edge_rows is not None:
+            target = self.edge_rows[:, None] * target
+        return self.smooth_rest + self.parts[0][1] * self.pad_rows(self.g.T @ target)
 
     def stiffened(self, vertices, factor: float) -> "_LevelFit":
         """A copy whose smoothness rows touching ``vertices`` (n,) bool weigh ``factor`` times more."""
@@ -370,17 +609,16 @@ class _LevelFit:
 
         import scipy.sparse as sp
 
-        touches = (abs(self.operator) @ vertices.astype(np.float64)) > 0
-        weights = np.where(touches, factor, 1.0)
+        mask = self.pad_rows(vertices.astype(np.float64)[:, None])[:, 0]
+        row_weights = [np.where((abs(op) @ mask) > 0, factor, 1.0) for op, _, _ in self.parts]
         other = copy.copy(self)
-        other.smooth = (self.operator.T @ sp.diags(weights) @ self.operator).tocsr()
-        other.smooth_rest = other.smooth @ self.rest
+        other._assemble_smoothness(row_weights)
         # landmarks inside the stiffened region pull less (a landmark dragging a fold open)
-        inside = (abs(self.landmarks) @ vertices.astype(np.float64)) > 0
+        inside = (abs(self.landmarks) @ mask) > 0
         scale = np.where(inside, 1.0 / factor, 1.0)
         other.landmarks = (sp.diags(scale) @ self.landmarks).tocsr()
         other.landmarks_gram = (other.landmarks.T @ other.landmarks).tocsr()
-        other.landmark_scale = scale
+        other.landmark_scale = scale * self.landmark_scale
         return other
 
 
@@ -425,13 +663,30 @@ def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[Surface
     return index, False
 
 
+def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weight: float) -> FloatArray:
+    """(n, 3) float: the level deformed by its landmarks and smoothness alone (no surface data).
+
+    Minimises ``E_s + landmark_weight * E_m`` (stiffness 1): the smoothness term extends the
+    landmarks' displacement over the template (to the rim, where no landmark is).
+    """
+    import scipy.sparse as sp
+
+    matrix = (fit.smooth + landmark_weight * fit.landmarks_gram + sp.identity(fit.size) * 1e-9).tocsr()
+    rhs = fit.smooth_rest + landmark_weight * (fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks))
+    return _Factor(matrix).solve(rhs)[:fit.n]
+
+
 def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
                schedule, stage: str, options: RegistrationOptions, face_size: float, clock: _Clock,
-               target_curvature=None, first_iteration: int = 0, no_data=None):
+               target_curvature=None, first_iteration: int = 0, no_data=None, release: float = 1.0):
     """Generator over the schedule's iterations of one level; returns (vertices, iterations, residual).
 
     no_data : (n,) bool  vertices whose matches are ignored (they follow the smoothness term)
+    release : from the schedule's second step on, landmarks whose triangle has surface matches at
+              all three corners weigh this much (1: unchanged)
     """
+    import scipy.sparse as sp
+
     max_distance = options.max_distance * face_size
     tolerance = options.convergence * face_size
     landmark_rhs = fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks)
@@ -440,11 +695,21 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
     factor_weights = None
     iteration = first_iteration
     residual = 0.0
-    for step in schedule:
-        b = step.stiffness * (options.bending_factor if options.smoothness in ("bending", "gradient") else 1.0)
+    z = fit.initial_unknowns(x)
+    n = fit.n
+    landmark_gram = fit.landmarks_gram
+    landmark_corners = fit.triangles[np.asarray(fit.level.landmark_triangles, dtype=np.int64)]
+    keep = None
+    for step_index, step in enumerate(schedule):
+        b = step.stiffness
         c = step.landmark_weight
         m = step.stiffness * options.similarity_membrane
-        base = (b * fit.smooth + c * fit.landmarks_gram + m * fit.membrane).tocsr()
+        if release != 1.0 and step_index > 0 and keep is not None:
+            reliable = keep[landmark_corners].all(axis=1)
+            scale = np.where(reliable, release, 1.0)
+            landmark_gram = (fit.landmarks.T @ sp.diags(scale) @ fit.landmarks).tocsr()
+            landmark_rhs = fit.landmarks.T @ ((scale * fit.landmark_scale)[:, None] * target_landmarks)
+        base = (b * fit.smooth + c * landmark_gram + m * fit.membrane).tocsr()
         for _ in range(step.max_iterations):
             normals = vertex_normals(x, fit.triangles)
             matches = index.closest(x, options.workers)
@@ -457,26 +722,21 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             plane = matches.face_normals
             offset = np.einsum("ij,ij->i", x - matches.points, plane)
             projected = x - offset[:, None] * plane
-            if options.smoothness == "edge_length":
-                direction = fit.g @ x
-                length = np.linalg.norm(direction, axis=1, keepdims=True)
-                direction /= np.where(length > 0, length, 1.0)
-                smooth_rhs = fit.g.T @ (fit.rest_lengths[:, None] * direction)
-            else:
-                smooth_rhs = fit.smooth_rest
-            rhs = w[:, None] * projected + b * smooth_rhs + c * landmark_rhs + m * fit.membrane_rest
-            import scipy.sparse as sp
-
-            matrix = base + sp.diags(w + 1e-9 * (1.0 + b))
-            key = (b, c, m)
-            changed = (np.count_nonzero(w != factor_weights) / fit.n) if factor_weights is not None else 1.0
+            rhs = (fit.pad_rows(w[:, None] * projected) + b * fit.smooth_rhs(x) + c * landmark_rhs
+                   + m * fit.membrane_rest)
+            diagonal = np.zeros(fit.size)
+            diagonal[:n] = w
+            matrix = base + sp.diags(diagonal + 1e-9 * (1.0 + b))
+            key = (b, c, m, step_index if release != 1.0 else 0)
+            changed = (np.count_nonzero(w != factor_weights) / n) if factor_weights is not None else 1.0
             if factor is None or key != factor_key or changed > options.refactor_fraction:
                 factor, factor_key, factor_weights = _Factor(matrix), key, w
-                x_new = factor.solve(rhs)
+                z_new = factor.solve(rhs)
             else:
-                x_new = x + factor.solve(rhs - matrix @ x)
+                z_new = z + factor.solve(rhs - matrix @ z)
+            x_new = z_new[:n]
             move = float(np.sqrt(np.einsum("ij,ij->i", x_new - x, x_new - x).max()))
-            x = x_new
+            x, z = x_new, z_new
             iteration += 1
             residual = float(np.abs(offset[keep]).mean() / face_size) if keep.any() else float("inf")
             clock.pause()
@@ -488,7 +748,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
 
 
 def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedule, stage, options, face_size,
-                             clock, target_curvature=None):
+                             clock, target_curvature=None, release: float = 1.0):
     """:func:`_fit_level`, then fold repair: while triangles are flipped (see
     :func:`faceapp.core.metrics.flipped_triangle_mask`), ignore the matches of their vertices and
     two rings around, make the smoothness there 10 times stiffer (100, 1000 on later rounds) and
@@ -509,7 +769,7 @@ def _fit_level_without_folds(fit: _LevelFit, x, index, target_landmarks, schedul
         no_data |= near > 0
     x, iterations, residual = yield from _fit_level(fit, x, index, target_landmarks, schedule, stage, options,
                                                     face_size, clock, target_curvature,
-                                                    no_data=no_data if no_data.any() else None)
+                                                    no_data=no_data if no_data.any() else None, release=release)
     flipped = flipped_triangle_mask(fit.rest, x, fit.triangles)
     for repair_round in range(1, options.fold_repairs + 1):
         if not flipped.any() or not schedule:
@@ -547,12 +807,15 @@ def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio
 
 
 # ---------------------------------------------------------------------- the whole registration
-def register_iter(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None):
+def register_iter(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None, *,
+                  landmark_weights=None):
     """Fit the template to a target, yielding a :class:`RegistrationStep` per iteration.
 
     index            : SurfaceIndex of the target (built once; :meth:`SurfaceIndex.from_mesh`)
     target_landmarks : (k, 3) float  the target's landmarks in ``template.landmark_names`` order
     template         : faceapp.io.template.Template (coarse and dense levels, upsample matrix)
+    landmark_weights : (k,) float >= 0  relative weight of each landmark in every stage (None: all 1;
+                       :func:`landmark_confidence_weights` maps a LandmarkSet's confidence to these)
     returns          : RegistrationResult (as ``StopIteration.value``; :func:`register` returns it)
 
     Stages: "rigid" (closed-form similarity on the landmarks, then scaled ICP on the surface),
@@ -575,7 +838,12 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     template_landmarks = coarse.landmark_positions()
 
     # rigid: closed form on the landmarks, orientation check, scaled ICP on the surface
-    similarity = similarity_from_points(template_landmarks, landmarks)
+    if landmark_weights is not None:
+        landmark_weights = np.asarray(landmark_weights, dtype=np.float64).reshape(-1)
+        if (landmark_weights.shape != (len(landmarks),) or not np.isfinite(landmark_weights).all()
+                or (landmark_weights < 0).any() or landmark_weights.sum() <= 0):
+            raise ValueError(f"landmark_weights must be {len(landmarks)} non-negative numbers, not all zero")
+    similarity = similarity_from_points(template_landmarks, landmarks, landmark_weights)
     rigid_distance = options.rigid_max_distance * face_size
     index, flipped = _orient(index, similarity.apply(coarse_neutral), similarity.apply_vectors(coarse_normals),
                              rigid_distance)
@@ -587,7 +855,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         similarity, used = scaled_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks,
                                       landmarks, rigid_distance, options.rigid_iterations,
                                       options.rigid_max_normal_angle, options.landmark_share,
-                                      tolerance=options.convergence * face_size)
+                                      tolerance=options.convergence * face_size, landmark_weights=landmark_weights)
         iterations["rigid"] = used
         clock.pause()
         yield RegistrationStep("rigid", used, similarity.apply(coarse_neutral), float("nan"), "coarse")
@@ -601,7 +869,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         affine, used = affine_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks, landmarks,
                                   rigid_distance, options.affine_iterations, options.rigid_max_normal_angle,
                                   options.landmark_share, options.affine_regularization, options.max_stretch,
-                                  tolerance=options.convergence * face_size)
+                                  tolerance=options.convergence * face_size, landmark_weights=landmark_weights)
         iterations["affine"] = used
         clock.pause()
         yield RegistrationStep("affine", used, affine.apply(coarse_neutral), float("nan"), "coarse")
@@ -613,23 +881,32 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     target_curvature = None
     if options.curvature_filter and not index.is_points:
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
-    coarse_rest = affine.apply(coarse_neutral)
-    coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral))
+    placement = similarity if options.rest_placement == "similarity" else affine
+    coarse_rest = placement.apply(coarse_neutral)
+    coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
+    x_start = coarse_rest.copy()
+    if options.landmark_warp > 0:
+        x_start = landmark_warp(coarse_fit, landmarks, options.landmark_warp)
+    if options.rest_placement == "warp":
+        coarse_rest = x_start.copy()
+        coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
     x_coarse, iterations["coarse"], residual = yield from _fit_level_without_folds(
-        coarse_fit, coarse_rest.copy(), index, landmarks, options.coarse_schedule, "coarse", options, face_size,
+        coarse_fit, x_start, index, landmarks, options.coarse_schedule, "coarse", options, face_size,
         clock, target_curvature)
     clock.pause()
 
     # dense
     clock.start("dense")
-    dense_rest = affine.apply(np.asarray(dense.neutral, dtype=np.float64))
+    dense_rest = placement.apply(np.asarray(dense.neutral, dtype=np.float64))
+    if options.rest_placement == "warp":
+        dense_rest = dense_rest + template.upsample @ (coarse_rest - placement.apply(coarse_neutral))
     x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
     if options.dense and options.dense_schedule:
         dense_fit = _LevelFit(dense, dense_rest, options,
-                              similarity.apply(np.asarray(dense.neutral, dtype=np.float64)))
+                              similarity.apply(np.asarray(dense.neutral, dtype=np.float64)), landmark_weights)
         x_dense, iterations["dense"], residual = yield from _fit_level_without_folds(
             dense_fit, x_dense, index, landmarks, options.dense_schedule, "dense", options, face_size, clock,
-            target_curvature)
+            target_curvature, release=options.landmark_release)
     clock.pause()
 
     residuals = np.linalg.norm(dense.landmark_positions(x_dense) - landmarks, axis=1) / face_size
@@ -642,9 +919,9 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
 
 
 def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,
-             on_step=None) -> RegistrationResult:
+             on_step=None, *, landmark_weights=None) -> RegistrationResult:
     """Run :func:`register_iter` to the end (calling ``on_step(step)`` per iteration) and return its result."""
-    generator = register_iter(index, target_landmarks, template, options)
+    generator = register_iter(index, target_landmarks, template, options, landmark_weights=landmark_weights)
     while True:
         try:
             step = next(generator)

@@ -318,19 +318,23 @@ def _surface_pairs(points, normals, index, transform, max_distance, max_angle_de
 
 
 def _icp(fit, points, normals, index, initial, landmark_source, landmark_target, max_distance,
-         iterations, max_angle_degrees, landmark_share, tolerance):
-    """Alternate closest points and ``fit(points, matches, kept, landmark weight, current)``."""
+         iterations, max_angle_degrees, landmark_share, tolerance, landmark_weights=None):
+    """Alternate closest points and ``fit(points, matches, kept, landmark weights, current)``.
+
+    landmark_weights : (k,) float relative weight of each landmark (1: full; None: all 1)
+    """
     lm_s = as_finite_points(landmark_source, "template landmarks")
     lm_t = as_finite_points(landmark_target, "target landmarks")
     if lm_s.shape != lm_t.shape:
         raise ValueError("template and target landmarks differ in shape")
+    relative = _weights(landmark_weights, len(lm_s), "landmark weights")
     transform = initial
     used = 0
     for used in range(1, iterations + 1):
         kept, matches = _surface_pairs(points, normals, index, transform, max_distance, max_angle_degrees)
         if len(kept) < 3:
             break
-        landmark_weight = landmark_share * len(kept) / max(len(lm_s), 1)
+        landmark_weight = landmark_share * len(kept) / max(len(lm_s), 1) * relative
         updated = fit(points[kept], matches, kept, lm_s, lm_t, landmark_weight, transform)
         change = np.abs(updated.apply(points) - transform.apply(points)).max()
         transform = updated
@@ -341,7 +345,8 @@ def _icp(fit, points, normals, index, initial, landmark_source, landmark_target,
 
 def scaled_icp(points, normals, index, initial: Similarity, landmark_source, landmark_target,
                max_distance: float, iterations: int = 10, max_angle_degrees: float = 60.0,
-               landmark_share: float = 1.0, tolerance: float = 0.0) -> tuple[Similarity, int]:
+               landmark_share: float = 1.0, tolerance: float = 0.0,
+               landmark_weights=None) -> tuple[Similarity, int]:
     """Scaled ICP: refine a similarity by alternating closest points and Umeyama fits.
 
     Every fit uses the template ``points`` whose closest target point passes the filters
@@ -355,21 +360,22 @@ def scaled_icp(points, normals, index, initial: Similarity, landmark_source, lan
     landmark_source : (k, 3) float  template landmarks; landmark_target (k, 3) the target's
     max_distance    : longest accepted match, target units
     tolerance       : stop when no point moves more than this (target units)
+    landmark_weights: (k,) float  relative weight of each landmark (e.g. from its confidence), or None
     returns         : (the similarity, iterations used)
     """
     def fit(source, matches, kept, lm_s, lm_t, landmark_weight, _):
-        weights = np.concatenate([np.ones(len(source)), np.full(len(lm_s), landmark_weight)])
+        weights = np.concatenate([np.ones(len(source)), landmark_weight])
         return similarity_from_points(np.concatenate([source, lm_s]),
                                       np.concatenate([matches.points[kept], lm_t]), weights)
 
     return _icp(fit, points, normals, index, initial, landmark_source, landmark_target, max_distance,
-                iterations, max_angle_degrees, landmark_share, tolerance)
+                iterations, max_angle_degrees, landmark_share, tolerance, landmark_weights)
 
 
 def affine_icp(points, normals, index, initial: Similarity, landmark_source, landmark_target,
                max_distance: float, iterations: int = 10, max_angle_degrees: float = 60.0,
                landmark_share: float = 1.0, regularization: float = 0.05, max_stretch: float = 2.0,
-               tolerance: float = 0.0) -> tuple[Affine, int]:
+               tolerance: float = 0.0, landmark_weights=None) -> tuple[Affine, int]:
     """The global affine stage: ICP with point-to-plane :func:`affine_point_to_plane` fits.
 
     Each fit is regularised toward ``initial`` (the scaled-ICP similarity), with stretches
@@ -377,8 +383,9 @@ def affine_icp(points, normals, index, initial: Similarity, landmark_source, lan
     """
     def fit(source, matches, kept, lm_s, lm_t, landmark_weight, _):
         return affine_point_to_plane(source, matches.points[kept], matches.face_normals[kept], None, lm_s, lm_t,
-                                     np.full(len(lm_s), landmark_weight), prior=initial,
+                                     landmark_weight, prior=initial,
                                      regularization=regularization, max_stretch=max_stretch)
 
     return _icp(fit, points, normals, index, Affine.from_similarity(initial), landmark_source,
-                landmark_target, max_distance, iterations, max_angle_degrees, landmark_share, tolerance)
+                landmark_target, max_distance, iterations, max_angle_degrees, landmark_share, tolerance,
+                landmark_weights)

@@ -175,17 +175,20 @@ def template_to_target(vertices: np.ndarray, index) -> tuple[np.ndarray, np.ndar
 
 
 def register_target(target, landmarks, options=None, template=None, *, load_seconds: float = 0.0,
-                    landmarks_path=None):
+                    landmarks_path=None, use_confidence: bool = True):
     """Validate, register and measure; a generator of RegistrationSteps returning a TargetRegistration.
 
     target    : faceapp.io.meshes.LoadedMesh, faceapp.pipeline.target.Target or faceapp.core.mesh.Mesh
     landmarks : faceapp.core.landmarks.LandmarkSet with (at least) the 44 template landmarks
     options   : faceapp.core.nonrigid.RegistrationOptions (defaults if None)
     template  : faceapp.io.template.Template (default: load_template())
+    use_confidence : when ``landmarks.confidence`` is set, weight each landmark's term by it
+                (:func:`faceapp.core.nonrigid.landmark_confidence_weights`: confidence squared, at
+                least ``options.confidence_floor``), so uncertain proposed landmarks pull less
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
-    from faceapp.core.nonrigid import RegistrationOptions, register_iter
+    from faceapp.core.nonrigid import RegistrationOptions, landmark_confidence_weights, register_iter
 
     started = time.perf_counter()
     if template is None:
@@ -206,7 +209,11 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     layout = layout_warning(template, positions)
     if layout:
         warnings.append(layout)
-    result = yield from register_iter(index, positions, template, options)
+    weights = None
+    if use_confidence and landmarks.confidence is not None:
+        lookup = dict(zip(landmarks.names, landmarks.confidence))
+        weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor)
+    result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
 
     t0 = time.perf_counter()
     size = result.face_size
@@ -254,7 +261,10 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         "version": REPORT_VERSION,
         "target": {"path": None if path is None else str(path), "format": fmt, "kind": mesh.kind,
                    "vertices": mesh.n_vertices, "faces": mesh.n_faces, "warnings": list(load_warnings)},
-        "landmarks": {"path": None if landmarks_path is None else str(landmarks_path), "count": len(names)},
+        "landmarks": {"path": None if landmarks_path is None else str(landmarks_path), "count": len(names),
+                      "weights": None if weights is None else {
+                          "min": float(weights.min()), "mean": float(weights.mean()),
+                          "below_one": int(np.count_nonzero(weights < 1.0))}},
         "registration": {
             "coarse_vertices": template.coarse.n_vertices,
             "dense_vertices": template.dense.n_vertices,
