@@ -214,3 +214,43 @@ def test_bad_input_is_refused(level):
     with pytest.raises(ValueError, match="deviations"):
         mapping.apply(np.zeros((2, 5, 3)))
     assert mapping.landed.tolist().count(LANDED_CLOSEST) + mapping.landed.tolist().count(LANDED_RAY) == 10
+
+
+@pytest.mark.slow
+def test_lips_and_lids_keep_their_side_through_a_real_registration(level):
+    """The ICT head (lips touching right up to the corners, lids meeting at the canthi) fitted
+    with landmarks placed 1% of the face size off, as a person places them: no vertex lands on
+    the other lip or lid, except within 1% of the face size of a corner, where the lip or lid is
+    thinner than the registration's error there; those move no worse than the correctly sided
+    vertices beside them (measured: wrong-side vertices 0.3-0.9% from a corner)."""
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.core.transfer import prepare_transfer
+    from faceapp.pipeline.register import run_registration
+    from transfer_cases import ict_opening_sides
+
+    template = load_template()
+    mesh = ict_neutral_mesh()
+    true = mesh.vertices[template.landmark_ict_vertices]
+    face_size = float(np.linalg.norm(np.ptp(true, axis=0)))
+    noise = np.random.default_rng(1).normal(0.0, 0.01 * face_size / np.sqrt(3.0), true.shape)
+    result = run_registration(mesh, LandmarkSet(tuple(template.landmark_names), true + noise), None, template).result
+    conformed = result.dense
+    mapping = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
+                                template_neutral=level.neutral, face_size=face_size)
+    regions = opening_regions(conformed, level.triangles, level.opening_sides, MappingOptions().opening_zone)
+    transfer = prepare_transfer("localmap", level.neutral, conformed, level.triangles, level.rim)
+    for opening, shape in (("mouth", "jawOpen"), ("eye_L", "eyeBlink_L"), ("eye_R", "eyeBlink_R")):
+        upper, lower, corners = ict_opening_sides(opening, level)
+        wrong = np.concatenate([
+            upper[np.isin(mapping.triangles[upper], regions[f"{opening}_lower"]) & (mapping.falloff[upper] > 0)],
+            lower[np.isin(mapping.triangles[lower], regions[f"{opening}_upper"]) & (mapping.falloff[lower] > 0)]])
+        from_corner = np.linalg.norm(mesh.vertices[wrong][:, None] - mesh.vertices[corners][None], axis=2).min(axis=1)
+        assert (from_corner <= 0.01 * face_size).all(), (opening, from_corner / face_size)
+        truth = ict_positions(shape) - mesh.vertices
+        mapped = mapping.apply(transfer.apply(np.asarray(level.deviation(shape), dtype=np.float64)))
+        error = np.linalg.norm(mapped - truth, axis=1) / np.linalg.norm(truth[:NARROW], axis=1).max()
+        both = np.concatenate([upper, lower])
+        near = both[np.linalg.norm(mesh.vertices[both][:, None] - mesh.vertices[corners][None], axis=2).min(axis=1)
+                    <= 0.02 * face_size]
+        if len(wrong):
+            assert error[wrong].max() <= error[np.setdiff1d(near, wrong)].max(), opening

@@ -125,16 +125,22 @@ def male_head(template):
 
 @pytest.mark.slow
 def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
+    from faceapp.pipeline.transfer import cut_target_openings
+
     mesh, conformed, size = male_head
     result = transfer_to_target(mesh, conformed, template, face_size=size, aus=False, quality=False)
     fused = fused_openings(mesh, result.movement, conformed, template, size)
     assert fused["mouth"][0] >= 10 and fused["mouth"][1] >= 0.8
-    cut, info = cut_openings(mesh, conformed, template, face_size=size, openings=("mouth",))
+    opening = cut_target_openings(mesh, conformed, template, face_size=size, openings=("mouth",))
+    cut, info = opening.mesh, opening.info
+    assert (cut.n_vertices, info) == (cut_openings(mesh, conformed, template, face_size=size, openings=("mouth",))[0]
+                                      .n_vertices, info)
     assert info["mouth"]["cut_vertices"] >= 10
     assert cut.n_faces == mesh.n_faces and cut.n_vertices > mesh.n_vertices
     assert np.array_equal(cut.vertices[:mesh.n_vertices], mesh.vertices)
     assert len(cut.boundary_edges) > len(mesh.boundary_edges) + 10       # a new boundary along the lip line
-    opened = transfer_to_target(cut, conformed, template, face_size=size, aus=False, quality=False)
+    opened = transfer_to_target(cut, conformed, template, face_size=size, aus=False, quality=False,
+                                target_sides=opening.sides)
     after = fused_openings(cut, opened.movement, conformed, template, size)
     assert after["mouth"][1] < 0.5 and after["mouth"][0] < fused["mouth"][0] // 4
     # jawOpen now opens the mouth: each cut vertex and its copy part, one with each lip
@@ -144,10 +150,52 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
     parting = np.linalg.norm(jaw[copies] - jaw[originals], axis=1)
     largest = np.linalg.norm(jaw, axis=1).max()
     assert np.median(parting) > 0.3 * largest
+    # every copy is on the lower lip and its original on the upper one (the cut's own sides)
     sides = opened.movement.sides
-    in_mouth = np.isin(copies, sides["mouth_lower"])
-    assert in_mouth.mean() > 0.9
-    assert np.isin(originals[in_mouth], sides["mouth_upper"]).mean() > 0.9
+    assert np.isin(copies, sides["mouth_lower"]).all()
+    assert np.isin(originals, sides["mouth_upper"]).all()
+    # no polygon is stretched across the cut: no edge joins the two lips' vertices
+    e = cut.edges
+    label = np.zeros(cut.n_vertices, np.int8)
+    label[sides["mouth_upper"]], label[sides["mouth_lower"]] = 1, 2
+    joining = ((label[e[:, 0]] == 1) & (label[e[:, 1]] == 2)) | ((label[e[:, 0]] == 2) & (label[e[:, 1]] == 1))
+    from faceapp.pipeline.transfer import _between_corners
+
+    # (within CORNER_RADIUS of a corner the lips really meet and nothing is cut)
+    middle = _between_corners(cut.vertices[e].mean(axis=1), conformed, template.dense, "mouth", 1.5 * size)
+    assert not (joining & middle).any()
+
+
+@pytest.mark.slow
+def test_cut_lips_of_the_demo_scan_open_without_strips(template):
+    """The demo bust's lips are one coarse fused strip of triangles: the cut runs along a row of
+    vertices (not in a zigzag through the strip), so jawOpen opens the mouth without triangles
+    hanging across it (measured before: 18 edges stretched 3x or more, the strip's teeth)."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.pipeline.demo import demo_landmarks_path, demo_target_path
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import cut_target_openings
+
+    mesh = load_mesh(demo_target_path()).mesh
+    landmarks = read_landmarks(demo_landmarks_path(), known_names=template.landmark_names)
+    result = run_registration(mesh, landmarks, None, template).result
+    opening = cut_target_openings(mesh, result.dense, template, face_size=result.face_size)
+    assert opening.info["mouth"]["cut_vertices"] >= 5
+    transfer = transfer_to_target(opening.mesh, result.dense, template, face_size=result.face_size, aus=False,
+                                  quality=False, target_sides=opening.sides)
+    jaw = transfer.delta("jawOpen")
+    cut = opening.mesh
+    e = cut.edges
+    before = np.linalg.norm(cut.vertices[e[:, 0]] - cut.vertices[e[:, 1]], axis=1)
+    after = np.linalg.norm(cut.vertices[e[:, 0]] + jaw[e[:, 0]] - cut.vertices[e[:, 1]] - jaw[e[:, 1]], axis=1)
+    assert (after > 3.0 * before).sum() <= 2
+    # the mouth opens: the two rims of the cut part by a good share of the jaw's motion
+    copies = np.arange(mesh.n_vertices, cut.n_vertices)
+    originals = _originals(mesh, cut)
+    mouth_copies = np.isin(copies, opening.sides["mouth_lower"])
+    parting = np.linalg.norm(jaw[copies[mouth_copies]] - jaw[originals[mouth_copies]], axis=1)
+    assert np.median(parting) > 0.3 * np.linalg.norm(jaw, axis=1).max()
 
 
 def _originals(mesh, cut):

@@ -173,3 +173,31 @@ def ict_lip_sides(radius: float = 2.5) -> tuple[np.ndarray, np.ndarray]:
     upper = np.flatnonzero((1.5 * d_up < d_low) & (d_up <= radius))
     lower = np.flatnonzero((1.5 * d_low < d_up) & (d_low <= radius))
     return upper, lower
+
+
+def ict_opening_sides(opening: str, template_level, radius: float | None = None):
+    """(upper, lower, corners): ICT face vertices of the two lips ("mouth") or lids ("eye_L",
+    "eye_R") and the loop's two corner vertices, from the ICT mesh's own topology as in
+    :func:`ict_lip_sides` (the loop nearest the template's opening; corners at its x extremes;
+    halves split by the corner-to-corner line; clear 1.5x geodesic ratio within ``radius`` cm,
+    default 2.5 for the mouth and 1.2 for the eyes)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    face = ict_narrow_face()
+    centre = np.asarray(template_level.neutral)[np.asarray(template_level.openings[opening])].mean(axis=0)
+    loop = min(face.boundary_loops, key=lambda l: np.linalg.norm(face.vertices[l].mean(axis=0) - centre))
+    x = face.vertices[loop, 0]
+    corners = loop[[np.argmin(x), np.argmax(x)]]
+    rest = np.setdiff1d(loop, corners)
+    a, b = face.vertices[corners]
+    line_y = a[1] + (face.vertices[rest, 0] - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
+    upper_half, lower_half = rest[face.vertices[rest, 1] > line_y], rest[face.vertices[rest, 1] <= line_y]
+    e = face.edges
+    length = np.linalg.norm(face.vertices[e[:, 0]] - face.vertices[e[:, 1]], axis=1)
+    graph = sp.csr_matrix((length, (e[:, 0], e[:, 1])), shape=(face.n_vertices, face.n_vertices))
+    d_up = dijkstra(graph, directed=False, indices=upper_half, min_only=True)
+    d_low = dijkstra(graph, directed=False, indices=lower_half, min_only=True)
+    radius = (2.5 if opening == "mouth" else 1.2) if radius is None else radius
+    return (np.flatnonzero((1.5 * d_up < d_low) & (d_up <= radius)),
+            np.flatnonzero((1.5 * d_low < d_up) & (d_low <= radius)), corners)

@@ -429,7 +429,7 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
 def movement_map(target_vertices, conformed, triangles, *, target_normals=None, target_components=None,
                  target_edges=None, opening_sides: dict | None = None, template_neutral=None,
                  face_size: float | None = None, options: MappingOptions | None = None,
-                 unsigned_normals: bool = False) -> MovementMap:
+                 unsigned_normals: bool = False, target_sides: dict | None = None) -> MovementMap:
     """The sparse movement map from the conformed template to every target vertex.
 
     target_vertices   : (N, 3) float the user's target, in its own order and units
@@ -447,6 +447,9 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     face_size         : the length the options refer to (the landmark bounding-box diagonal);
                         default: the conformed template's landmark-free bounding-box diagonal
     unsigned_normals  : ignore the sign of ``target_normals`` (point clouds)
+    target_sides      : {"mouth_upper": (k,) int, ...} target vertices whose lip/lid side is known
+                        from the target's own structure (a cut opening: the polygons on each side
+                        of the cut); they get that side whatever the geometry says
     """
     options = options or MappingOptions()
     p = as_finite_points(target_vertices, "target_vertices")
@@ -529,7 +532,7 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
             raise ValueError("template_neutral must have the shape of conformed")
         regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0)
         sides = _assign_sides(p, normals, tri, q, f, surface.border_edges, opening_sides, regions, options,
-                              face_size, target_edges)
+                              face_size, target_edges, target_sides)
         centroids = q[f].mean(axis=1)
         for name, members in sides.items():
             opening, side = name.rsplit("_", 1)
@@ -549,6 +552,14 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
 
     compatible = cos >= min_cos
     on_face = (landed > 0) & (dist <= max_d) & ~border & compatible
+    if target_sides:
+        # a vertex whose side the target's structure fixes (a cut rim) follows that lip or lid fully
+        # even a little beyond max_distance (a fused lip's rim row can lie that far from its side)
+        forced = np.zeros(n_target, bool)
+        for name, ids in target_sides.items():
+            ids = np.asarray(ids, dtype=np.int64)
+            forced[ids[np.isin(ids, sides.get(name, np.zeros(0, np.int64)))]] = True
+        on_face |= forced & (landed > 0) & ~border & (dist <= 2.0 * max_d)
     falloff = np.where(landed > 0, smoothstep_falloff(dist, max_d, blend), 0.0)
     falloff[on_face] = 1.0
     # separate parts mostly off the face (eyeballs, teeth) stay still
@@ -576,14 +587,15 @@ def _still_parts(components: IntArray, on_face: BoolArray, follow_fraction: floa
 
 
 def _assign_sides(p, normals, landed_on, q, f, border, opening_sides, regions, options, face_size,
-                  target_edges=None) -> dict:
+                  target_edges=None, known=None) -> dict:
     """{"<opening>_<side>": target vertex ids}: the side of every target vertex that landed near
     an opening (``landed_on`` (N,) template triangle, -1 none; ``regions``: the two halves of
     each opening's neighbourhood).
 
     Each vertex's evidence (which region is nearer and faces its way) is then smoothed over the
     target's own connectivity within the zone: a lip is one connected surface, so its clear
-    vertices decide for the few that a registration error left ambiguous.
+    vertices decide for the few that a registration error left ambiguous. ``known`` sides
+    (``movement_map``'s ``target_sides``) override the evidence and anchor the smoothing.
     """
     def distance_and_facing(region, points, point_normals):
         surface = _TemplateSurface(q, f, region, border)
@@ -605,7 +617,15 @@ def _assign_sides(p, normals, landed_on, q, f, border, opening_sides, regions, o
         # nearer, and facing the same way: where the lips touch, the underside of the upper lip
         # faces the top of the lower lip, so the normals tell them apart within a registration error
         score = (d_low - d_up) + bias * (facing_up - facing_low)
+        # sides known from the target's structure (a cut) decide before the smoothing and after it
+        fixed = np.zeros(len(zone))
+        for name, sign in ((up_name, 1.0), (low_name, -1.0)):
+            if known and name in known:
+                fixed[np.isin(zone, np.asarray(known[name], dtype=np.int64))] = sign
+        fixed_score = fixed * max(float(np.abs(score).max()), face_size)
+        score = np.where(fixed != 0, fixed_score, score)
         score = _smooth_on_target(p, zone, score, target_edges, options.side_smoothing * face_size)
+        score = np.where(fixed != 0, fixed_score, score)
         out[up_name] = zone[score > 0]
         out[low_name] = zone[score <= 0]
     return out

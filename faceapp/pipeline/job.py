@@ -486,7 +486,7 @@ def _schedule(options):
 
 
 def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
-    from faceapp.pipeline.transfer import cut_openings, transfer_to_target
+    from faceapp.pipeline.transfer import cut_target_openings, transfer_to_target
 
     template = state["template"]
     settings = job.settings
@@ -499,15 +499,16 @@ def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
         if registration is None:
             raise JobSettingsError("the transfer needs a registration")
         result = registration.result
-        cut = None
+        cut = sides = None
         if settings.cut_openings:
             job.progress(0.05, "cutting fused lips and lids open")
-            target, cut = cut_openings(target, result.dense, template, face_size=result.face_size)
+            opened = cut_target_openings(target, result.dense, template, face_size=result.face_size)
+            target, cut, sides = opened.mesh, opened.info, opened.sides
             job.check()
         job.progress(0.2, f"transferring every shape and AU ({settings.method})")
         transfer = transfer_to_target(target, result.dense, template, face_size=result.face_size,
                                       method=settings.method, expression_scale=settings.expression_scale,
-                                      units=settings.units, cancel=job.cancel)
+                                      units=settings.units, cancel=job.cancel, target_sides=sides)
     if transfer.target_deltas.shape[1] != target.n_vertices:
         raise JobSettingsError(f"the given transfer is for {transfer.target_deltas.shape[1]} target vertices, "
                                f"the target has {target.n_vertices}")

@@ -157,7 +157,7 @@ def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[t
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
                        close_lids: bool = True, expression_scale: str = "face", units=None,
-                       cancel=None) -> TargetTransfer:
+                       cancel=None, target_sides=None) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
 
     target      : the user's target mesh or point cloud (its own topology and order)
@@ -169,6 +169,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     expression_scale : "face" (default) or "absolute" with ``units`` (see the module docstring)
     units       : the target's length unit (:func:`unit_length`), needed by "absolute"
     cancel      : ``cancel() -> bool``, polled between the steps (raises faceapp.errors.Cancelled)
+    target_sides : lip/lid sides known from a cut (:class:`OpeningCut` ``sides``)
     """
     from faceapp.core.mapping import mesh_movement_map
     from faceapp.core.transfer import DEFAULT_METHOD, prepare_transfer
@@ -187,8 +188,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     t1 = time.perf_counter()
     _check_cancelled(cancel)
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
-                                 template_neutral=lvl.neutral,
-                                 face_size=face_size, options=mapping_options)
+                                 template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
+                                 target_sides=target_sides)
     target_deltas = movement.apply(template_deltas).astype(np.float32)
     t2 = time.perf_counter()
     expression = {"scale": expression_scale, "units": None if units is None else units,
@@ -429,6 +430,21 @@ def _crossing_edges(target: Mesh, upper, lower, conformed, lvl, opening, face_si
     return crossing[_between_corners(mid, conformed, lvl, opening, face_size)]
 
 
+def _height_over_line(points, conformed, lvl, opening) -> np.ndarray:
+    """(m,) float: signed height of points over an opening's line (the midline between its upper and
+    lower loop on the conformed template, nearest loop vertices), along the opening's up direction."""
+    from scipy.spatial import cKDTree
+
+    upper = np.asarray(conformed)[np.asarray(lvl.opening_sides[f"{opening}_upper"])]
+    lower = np.asarray(conformed)[np.asarray(lvl.opening_sides[f"{opening}_lower"])]
+    rise = upper.mean(axis=0) - lower.mean(axis=0)
+    rise /= max(float(np.linalg.norm(rise)), 1e-300)
+    _, iu = cKDTree(upper).query(points)
+    _, il = cKDTree(lower).query(points)
+    middle = 0.5 * (upper[iu] + lower[il])
+    return (np.asarray(points) - middle) @ rise
+
+
 def _between_corners(points, conformed, lvl, opening, face_size) -> np.ndarray:
     """(m,) bool: points between an opening's two corners (along its axis) and not near them."""
     ends = np.asarray(lvl.opening_sides[f"{opening}_upper"])[[0, -1]]
@@ -443,8 +459,34 @@ def _between_corners(points, conformed, lvl, opening, face_size) -> np.ndarray:
 # closed mouths and eyes
 
 
+@dataclass(frozen=True, eq=False)
+class OpeningCut:
+    """A target cut open along its fused lips/lids (:func:`cut_target_openings`).
+
+    mesh  : the cut mesh (the target's vertices first, unchanged, then the copies)
+    info  : {opening: {"fused_edges", "cut_vertices"}} (JSON-ready)
+    sides : {"mouth_upper": (k,) int, ...} vertices of the cut mesh used only by polygons of that
+            side: the movement map must keep them there (``transfer_to_target(target_sides=)``),
+            else a vertex of an upper-lip polygon that the geometry calls lower stretches it across
+            the cut
+    """
+
+    mesh: Mesh
+    info: dict
+    sides: dict = field(default_factory=dict)
+
+
 def cut_openings(target: Mesh, conformed, template, *, face_size: float, openings=None,
                  mapping_options=None) -> tuple[Mesh, dict]:
+    """:func:`cut_target_openings` as ``(cut mesh, info)``; map the cut mesh with the cut's
+    ``sides`` (``cut_target_openings``) to keep each rim on its own lip or lid."""
+    cut = cut_target_openings(target, conformed, template, face_size=face_size, openings=openings,
+                              mapping_options=mapping_options)
+    return cut.mesh, cut.info
+
+
+def cut_target_openings(target: Mesh, conformed, template, *, face_size: float, openings=None,
+                        mapping_options=None) -> OpeningCut:
     """Cut fused lips and lids of a target open along the conformed template's lip/lid lines.
 
     A scan's lips are one continuous surface, so jawOpen could only stretch them. Where a row
@@ -456,14 +498,14 @@ def cut_openings(target: Mesh, conformed, template, *, face_size: float, opening
     then the copies. Per-vertex colours and normals are copied with them; per-corner UVs stay.
 
     openings : the openings to consider (default all: "mouth", "eye_L", "eye_R")
-    returns  : (the cut mesh, {opening: {"fused_edges", "cut_vertices"}})
+    returns  : :class:`OpeningCut` (the cut mesh, {opening: {"fused_edges", "cut_vertices"}}, sides)
     """
     from dataclasses import replace
 
     from faceapp.core.mapping import mesh_movement_map
 
     if target.is_points:
-        return target, {}
+        return OpeningCut(target, {})
     lvl = template.level(LEVEL)
     conformed = np.asarray(conformed, dtype=np.float64)
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
@@ -473,6 +515,7 @@ def cut_openings(target: Mesh, conformed, template, *, face_size: float, opening
     face_of_corner = np.repeat(np.arange(target.n_faces), target.face_sizes)
     copies = []
     info = {}
+    polygon_sides = {}
     n = target.n_vertices
     for opening in openings or lvl.openings:
         upper = movement.sides.get(f"{opening}_upper", np.zeros(0, np.int64))
@@ -488,6 +531,17 @@ def cut_openings(target: Mesh, conformed, template, *, face_size: float, opening
         ups = np.bincount(face_of_corner, weights=corner_side == 1, minlength=target.n_faces)
         lows = np.bincount(face_of_corner, weights=corner_side == 2, minlength=target.n_faces)
         face_side = np.where(lows > ups, 2, np.where(ups > 0, 1, 0))
+        # a polygon spanning the line (a fused lip's strip) goes to the side whose vertices are
+        # farther from the line: the cut then runs along the nearer row of vertices, not in a zigzag
+        # through the strip (which leaves teeth hanging from both lips)
+        strip = (ups > 0) & (lows > 0)
+        if strip.any():
+            height = _height_over_line(target.vertices, conformed, lvl, opening)
+            upper_height = np.bincount(face_of_corner, weights=np.where(corner_side == 1, height[target.face_vertices], 0),
+                                       minlength=target.n_faces) / np.maximum(ups, 1)
+            lower_depth = -np.bincount(face_of_corner, weights=np.where(corner_side == 2, height[target.face_vertices], 0),
+                                       minlength=target.n_faces) / np.maximum(lows, 1)
+            face_side[strip] = np.where(lower_depth[strip] < upper_height[strip], 1, 2)
         # vertices used by polygons of both sides, away from the corners
         corner_face_side = face_side[face_of_corner]
         on_upper = np.zeros(n, bool)
@@ -498,6 +552,7 @@ def cut_openings(target: Mesh, conformed, template, *, face_size: float, opening
         split = candidates[_between_corners(target.vertices[candidates], conformed, lvl, opening, face_size)]
         if len(split) == 0:
             continue
+        polygon_sides[opening] = face_side
         new_index = np.full(n, -1, np.int64)
         new_index[split] = n + sum(len(c) for c in copies) + np.arange(len(split))
         use_copy = (corner_face_side == 2) & (new_index[target.face_vertices] >= 0)
@@ -505,14 +560,25 @@ def cut_openings(target: Mesh, conformed, template, *, face_size: float, opening
         copies.append(split)
         info[opening]["cut_vertices"] = int(len(split))
     if not copies:
-        return target, info
+        return OpeningCut(target, info)
     source = np.concatenate(copies)
     vertices = np.concatenate([target.vertices, target.vertices[source]])
     colors = None if target.colors is None else np.concatenate([target.colors, target.colors[source]])
     normals = None if target.vertex_normals is None else np.concatenate([target.vertex_normals,
                                                                          target.vertex_normals[source]])
     cut = replace(target, vertices=vertices, face_vertices=fv, colors=colors, vertex_normals=normals)
-    return cut, info
+    # after the cut, a vertex near the line is used by polygons of one side only: that is its side
+    sides = {}
+    for opening, face_side in polygon_sides.items():
+        corner_face_side = face_side[face_of_corner]
+        used = {}
+        for code, name in ((1, "upper"), (2, "lower")):
+            flags = np.zeros(len(vertices), bool)
+            flags[fv[corner_face_side == code]] = True
+            used[name] = flags
+        sides[f"{opening}_upper"] = np.flatnonzero(used["upper"] & ~used["lower"])
+        sides[f"{opening}_lower"] = np.flatnonzero(used["lower"] & ~used["upper"])
+    return OpeningCut(cut, info, sides)
 
 
 # ---------------------------------------------------------------------------------------------
