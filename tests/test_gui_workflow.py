@@ -508,6 +508,9 @@ def test_export_a_glb_through_the_dialog_matches_the_cli_path(fitted, tmp_path):
     assert dialog.progress.value() == 1000
     glb = tmp_path / "gui" / "face.glb"
     assert glb.is_file() and dialog.result["glb"] == [glb]
+    report = json.loads((tmp_path / "gui" / "report.json").read_text())  # faceapp run's job report
+    assert [s["status"] for s in report["stages"]] == ["given", "given", "given", "given", "done"]
+    assert (tmp_path / "gui" / "registration" / "conformed.ply").is_file()
     assert_valid_gltf(glb)
     # the CLI's call on the same data writes the same bytes
     reference = export_animation(win.target.mesh, win.transfer.names, win.transfer.target_deltas,
@@ -562,6 +565,16 @@ def test_project_round_trip_keeps_the_fit_and_the_curves(fitted, qtbot, tmp_path
         wait_until(lambda: other.project.expression_deltas is not None, timeout=300)
         np.testing.assert_allclose(other.project.expression_deltas, win.project.expression_deltas, atol=1e-5)
         assert other.step_blocker("export") is None
+        # the reopened fit exports as the job's given registration
+        dialog = other.open_export_dialog()
+        dialog.set_formats(["curves"])
+        dialog.folder_edit.setText(str(tmp_path / "reopened"))
+        assert dialog.start()
+        wait_until(lambda: not dialog.running, timeout=120)
+        assert dialog.error is None, dialog.error
+        assert (tmp_path / "reopened" / "registration" / "conformed.ply").is_file()
+        assert (tmp_path / "reopened" / "curves" / "curves.json").is_file()
+        dialog.close()
     finally:
         close_window(other)
 

@@ -1,9 +1,9 @@
 """The Export dialog: glb, frames, video, curves and shapes into a folder, with progress and cancel.
 
-It runs :func:`export_job` in a worker thread: the same calls ``faceapp run --export ...``
-makes (:func:`faceapp.pipeline.export.export_animation` for glb/frames/video/curves,
-:func:`faceapp.pipeline.transfer.write_shapes` for shapes), with the project's clips, so the
-files are what the CLI writes for the same settings. Nothing partial is left on failure or
+It runs :func:`export_job` in a worker thread: :func:`faceapp.pipeline.job.run_job`, the job
+``faceapp run`` runs, given the window's target, landmarks, fit and transfer (so only its
+export stage runs) and the project's clips: the folder gets what the CLI writes for the same
+settings (``registration/``, ``report.json``, the exports). Nothing partial is left on failure or
 cancel (the pipeline stages everything); a failure shows an error dialog and the window stays.
 """
 
@@ -27,30 +27,34 @@ FORMATS = (("glb", "glTF binary (.glb): morph targets and one animation per clip
            ("shapes", "Shapes: every shape and AU at full weight (PLY)"))
 
 
-def export_job(target_mesh, transfer, clips, out_dir, formats, progress=None, cancel=None, name: str = "face"):
-    """What the dialog runs in its worker: {format: [written paths]} (as ``faceapp run`` exports).
+def registration_of(results):
+    """A :class:`faceapp.pipeline.register.TargetRegistration` standing for a saved fit
+    (:class:`faceapp.session.project.FitResults`): what the job writes into ``registration/``."""
+    from types import SimpleNamespace
 
-    target_mesh : the target (its own topology); transfer : the TargetTransfer of the fit
-    clips       : {name: Clip}; formats : subset of glb, frames, video, curves, shapes
+    from faceapp.pipeline.register import TargetRegistration
+
+    result = SimpleNamespace(dense=results.conformed, coarse=results.conformed_coarse, face_size=results.face_size)
+    return TargetRegistration(result=result, template_errors=results.template_errors, covered=results.covered,
+                              report=results.report)
+
+
+def export_job(target, landmarks, registration, transfer, template, clips, out_dir, formats, options=None,
+               progress=None, cancel=None, name: str = "face"):
+    """What the dialog runs in its worker: :func:`faceapp.pipeline.job.run_job` (``faceapp run``'s
+    job) with the window's target, landmarks, fit and transfer given, so only the export stage
+    runs; returns {output: [written paths]}.
+
+    progress : ``progress(fraction, message)``; cancel : ``cancel() -> bool``
     """
-    from faceapp.io.export_support import check_cancelled
-    from faceapp.pipeline.export import export_animation
-    from faceapp.pipeline.transfer import write_shapes
+    from faceapp.pipeline.job import JobSettings, run_job
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = {}
-    animation = [f for f in formats if f != "shapes"]
-    if "shapes" in formats:
-        check_cancelled(cancel)
-        if progress is not None:
-            progress(0.0, "writing the shapes")
-        written["shapes"] = list(write_shapes(out, target_mesh, transfer, cancel=cancel))
-    if animation:
-        result = export_animation(target_mesh, transfer.names, transfer.target_deltas, clips, out, formats=animation,
-                                  progress=progress, cancel=cancel, name=name)
-        written.update(result.files)
-    return written
+    settings = JobSettings(out_dir=out_dir, landmarks=landmarks, exports=tuple(formats), clips=dict(clips),
+                           registration_options=options, name=name)
+    relay = None if progress is None else (lambda event: progress(event.fraction, event.message))
+    result = run_job(settings, relay, cancel, template=template, target=target, landmarks=landmarks,
+                     registration=registration, transfer=transfer)
+    return result.files
 
 
 class ExportDialog(QDialog):
@@ -172,9 +176,12 @@ class ExportDialog(QDialog):
         self.message.setText("Exporting...")
         self.export_button.setEnabled(False)
         self.cancel_button.setText("Cancel")
-        self.worker = start_worker(export_job, window.target.mesh, window.transfer, clips, folder, formats,
-                                   progress=self.relay.report, cancel=self._cancel.is_set,
-                                   name=self.name_edit.text().strip() or "face",
+        registration = window.registration if window.registration is not None else \
+            registration_of(window.project.results)
+        self.worker = start_worker(export_job, window.target, window.project.landmark_set(), registration,
+                                   window.transfer, window.template, clips, folder, formats,
+                                   options=window.project.options, progress=self.relay.report,
+                                   cancel=self._cancel.is_set, name=self.name_edit.text().strip() or "face",
                                    on_return=self._on_done, on_error=self._on_error, on_finish=self._on_finish)
         window.set_busy("export", "Exporting")
         return True
@@ -199,10 +206,10 @@ class ExportDialog(QDialog):
         self.window.statusBar().showMessage(f"Exported {', '.join(written)} ({count} files)", 8000)
 
     def _on_error(self, error) -> None:
-        from faceapp.errors import ExportCancelled
+        from faceapp.errors import Cancelled, ExportCancelled
 
         self.error = error
-        if isinstance(error, ExportCancelled):
+        if isinstance(error, (Cancelled, ExportCancelled)):
             self.message.setText("Cancelled: nothing was written.")
             self.progress.setValue(0)
             return

@@ -123,6 +123,7 @@ class FitPanel(QWidget):
         self.window = window
         self.project = window.project
         self.worker = None
+        self.last_registration = self.last_results = None  # the last fit run here
         self.steps_seen = 0
         self.frames_drawn = 0
         self._pending_step = None
@@ -399,6 +400,7 @@ class FitPanel(QWidget):
         registration, target_errors, target_covered = value
         self._pending_step = None
         results = results_of(registration, target_errors, target_covered)
+        self.last_registration, self.last_results = registration, results
         self.project.set_results(results)
         self.progress.setValue(100)
         self.window.statusBar().showMessage(

@@ -141,6 +141,7 @@ class MainWindow(QMainWindow):
         self.target = None  # faceapp.pipeline.target.Target once a file is open
         self.target_axes = None  # (up, forward) signed axis names of the target, once estimated
         self.transfer = None  # faceapp.pipeline.transfer.TargetTransfer of the current fit
+        self.registration = None  # the TargetRegistration of a fit run in this window (None after a load)
         self.animator = None  # faceapp.gui.timeline.Animator over the transfer's deltas
         self.display = "neutral"  # what the target shows: "neutral", "preview" (sliders) or "clip"
         self.transfer_running = False
@@ -705,6 +706,11 @@ class MainWindow(QMainWindow):
                 self.scene.update_template(render=False)
         elif aspect == "results":
             self.transfer = self.animator = None
+            if self.fit_panel.last_registration is not None and self.project.results is not None and \
+                    self.fit_panel.last_results is self.project.results:
+                self.registration = self.fit_panel.last_registration
+            else:
+                self.registration = None
             self.display = "neutral"
             self.scene.reset_target_vertices(render=False)
             self._place_template()
@@ -954,6 +960,7 @@ class MainWindow(QMainWindow):
         self.target = target
         self.target_axes = None
         self.transfer = self.animator = None
+        self.registration = None
         self.display = "neutral"
         self._show_counts(target)
         self.scene.set_target(target.mesh)
