@@ -183,16 +183,29 @@ def test_bad_settings_are_refused_before_any_work(canonical, tmp_path):
     assert not (tmp_path / "e").exists()
 
 
-def test_auto_landmarks_without_the_proposal_are_refused_clearly(canonical, tmp_path):
+@pytest.mark.slow
+def test_auto_landmarks_are_proposed_and_written(canonical, template, tmp_path):
+    """``--landmarks auto``: the automatic proposal runs in the landmarks stage, the job goes on
+    with it and DIR gets the proposed landmarks.json; without the proposal, a clear refusal."""
+    from faceapp.io.landmarks import read_landmarks
     from faceapp.pipeline.job import auto_landmarks_available
 
     target, _ = canonical
-    if auto_landmarks_available():
-        pytest.skip("the automatic landmark proposal exists: 'auto' is accepted")
-    result = faceapp_cli("run", str(target), "--landmarks", "auto", "--out", str(tmp_path / "o"))
-    assert result.returncode == 1
-    line = result.stderr.strip().splitlines()[-1]
-    assert line.startswith("faceapp: error:") and "auto" in line and "landmark file" in line
+    out = tmp_path / "auto"
+    result = faceapp_cli("run", str(target), "--landmarks", "auto", "--out", str(out), "--export", "curves",
+                         "--emotions", "fear")
+    if not auto_landmarks_available():
+        assert result.returncode == 1
+        line = result.stderr.strip().splitlines()[-1]
+        assert line.startswith("faceapp: error:") and "auto" in line and "landmark file" in line
+        return
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["landmarks"]["source"] == "auto" and report["outputs"]["landmarks"] == "landmarks.json"
+    assert "sources" in report["landmarks"]["provenance"]
+    proposed = read_landmarks(out / "landmarks.json", known_names=template.landmark_names)
+    assert len(proposed) == 44
+    assert report["registration"]["status"] == "ok"
 
 
 def test_errors_of_the_job_are_faceapp_errors(template, canonical, tmp_path):

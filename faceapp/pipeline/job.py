@@ -417,27 +417,34 @@ def auto_landmarks_available() -> bool:
 def resolve_job_landmarks(target, spec, template):
     """(LandmarkSet, report section) of a landmark spec: a file, or "auto".
 
-    ``"auto"`` goes through ``faceapp.pipeline.propose.resolve_landmarks`` (target mesh, spec);
-    while that does not exist, "auto" is refused with a LandmarkError saying so.
+    ``"auto"`` goes through :func:`faceapp.pipeline.propose.resolve_landmarks` (the automatic
+    proposal); were that missing, "auto" is refused with a LandmarkError saying so. The report
+    section gets the proposal's per-landmark provenance (``landmark_report``) when available.
     """
     from faceapp.errors import LandmarkError
     from faceapp.io.landmarks import read_landmarks
 
     auto = str(spec).strip().lower() == "auto"
+    start = time.perf_counter()
     if auto:
         if not auto_landmarks_available():
             raise LandmarkError("automatic landmarks ('auto') are not available in this version: "
                                 "give the target's landmark file (faceapp landmarks TARGET proposes one)")
         from faceapp.pipeline.propose import resolve_landmarks
 
-        start = time.perf_counter()
-        landmarks = resolve_landmarks(getattr(target, "mesh", target), "auto")
-        flagged = [n for n, c in zip(landmarks.names, landmarks.confidence)
-                   if c < 0.5] if landmarks.confidence is not None else []
-        return landmarks, {"source": "auto", "path": LANDMARKS_NAME, "count": len(landmarks),
-                           "flagged": flagged, "seconds": time.perf_counter() - start}
-    landmarks = read_landmarks(spec, known_names=template.landmark_names)
-    return landmarks, {"source": "file", "path": str(spec), "count": len(landmarks)}
+        landmarks = resolve_landmarks(target, "auto", template=template)
+        info = {"source": "auto", "path": LANDMARKS_NAME, "count": len(landmarks)}
+    else:
+        landmarks = read_landmarks(spec, known_names=template.landmark_names)
+        info = {"source": "file", "path": str(spec), "count": len(landmarks)}
+    info["seconds"] = time.perf_counter() - start
+    try:
+        from faceapp.pipeline.propose import landmark_report
+    except ImportError:  # pragma: no cover - the proposal module always exists here
+        landmark_report = None
+    if landmark_report is not None:
+        info["provenance"] = landmark_report(landmarks)
+    return landmarks, info
 
 
 def _register_stage(job: _Job, state: dict, given: bool) -> str:
