@@ -18,6 +18,14 @@ For every method and case, over the 55 source shapes:
 - times: per shape after the factorisation, and the movement map's construction (whole
   target; ``benchmarks/transfer.py --timing`` measures 55 shapes onto a 50k target).
 
+Expression scale: every method scales the expressions with the face by default
+(``expression_scale="face"``). ``*-abs`` variants use ``"absolute"`` with the case's units
+given (the case's unit factor: expressions keep the source's physical size). For this ground
+truth "absolute" is the ground truth's own assumption (ICT-FaceKit adds the same expression,
+in cm, to every identity), so it is exact where the default is off by the face's size
+difference (faces C and E): it is not the default's accuracy, and it needs the units, which a
+user's scan rarely states.
+
 Correspondence is perfect (the true conformed template) unless ``--registration`` runs the real
 registration first (slower; what a user gets). Usage::
 
@@ -44,7 +52,7 @@ from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E40
 from faceapp.io.template import load_template  # noqa: E402
 from faceapp.pipeline.transfer import lid_closure  # noqa: E402
 
-#: method label -> (transfer method, options)
+#: method label -> (transfer method, options); a "-abs" suffix adds the absolute expression scale
 METHOD_VARIANTS = {
     "copy": ("copy", TransferOptions()),
     "paper": ("paper", TransferOptions()),
@@ -55,7 +63,13 @@ METHOD_VARIANTS = {
     "localmap-l1": ("localmap", TransferOptions(localmap_regularization=1.0)),
     "localmap-l100": ("localmap", TransferOptions(localmap_regularization=100.0)),
 }
-DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int")
+METHOD_VARIANTS.update({f"{label}-abs": value for label, value in list(METHOD_VARIANTS.items())})
+DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int", "copy-abs", "localmap-abs")
+
+
+def expression_scale_of(label: str, case_name: str):
+    """None ("face") or, for a "-abs" label, the case's source-to-target unit factor."""
+    return float(gt.CASES[case_name][3]) if label.endswith("-abs") else None
 GROUPS = {"ict": "ICT GT meshes", "points": "noisy point clouds", "stretched": "stretched faces"}
 NARROW_TRIANGLES = 13120    # the ICT narrow face (the template's coverage) in the fan triangulation
 FACE_MATCH = 0.01           # a target point within this fraction of the face size of the ICT face
@@ -212,7 +226,8 @@ def main(argv=None) -> int:
         map_seconds = time.perf_counter() - started
         for label in methods:
             method, options = METHOD_VARIANTS[label]
-            transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options)
+            transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options,
+                                        expression_scale_of(label, case_name))
             t0 = time.perf_counter()
             deviations = transfer.apply(source)
             per_shape = (time.perf_counter() - t0) / len(names)
@@ -244,6 +259,18 @@ def main(argv=None) -> int:
             worst = max(r["p99_max"] for r in sel)
             print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
                   f"{worst:9.4f} {mean['blink']:6.3f} {mean['blink_closed']:6.3f}")
+    faces = sorted({gt.CASES[r["case"]][0] for r in rows})
+    print()
+    print("by identity (mean rel map over its cases; faces C and E are 10% smaller / 14% larger than the "
+          "template,
+and the ground truth keeps ICT's expressions at their size in cm: '-abs' is that assumption)")
+    print(f"{'method':14s} " + " ".join(f"{face:>7s}" for face in faces))
+    for label in methods:
+        cells = []
+        for face in faces:
+            sel = [r["rel_map"] for r in rows if r["method"] == label and gt.CASES[r["case"]][0] == face]
+            cells.append(f"{np.mean(sel):7.4f}" if sel else f"{'-':>7s}")
+        print(f"{label:14s} " + " ".join(cells))
     return 0
 
 
