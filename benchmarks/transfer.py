@@ -262,8 +262,7 @@ def main(argv=None) -> int:
     faces = sorted({gt.CASES[r["case"]][0] for r in rows})
     print()
     print("by identity (mean rel map over its cases; faces C and E are 10% smaller / 14% larger than the "
-          "template,
-and the ground truth keeps ICT's expressions at their size in cm: '-abs' is that assumption)")
+          "template,\nand the ground truth keeps ICT's expressions at their size in cm: '-abs' is that assumption)")
     print(f"{'method':14s} " + " ".join(f"{face:>7s}" for face in faces))
     for label in methods:
         cells = []
