@@ -1,19 +1,22 @@
 """Animation and export speed: glb export, per-frame evaluation (scrubbing), the demo target's exports.
 
-    python benchmarks/animation.py            # everything (video at 360x360)
-    python benchmarks/animation.py --quick    # skip the video renders
+    python benchmarks/animation.py               # real transferred shapes (registers 2 targets first)
+    python benchmarks/animation.py --quick       # skip the video renders
+    python benchmarks/animation.py --synthetic   # synthetic deltas instead (no registration)
 
-Targets and deltas (until the transfer part provides real ones, the lead reruns with those):
-* 50k target: the nefertiti bust (49,971 vertices, 99,938 triangles) from ../shared/data with
-  55 synthetic shapes, each moving a smooth patch of 5-30 % of the vertices (realistic
-  sparsity: an AU moves part of a head), plus the worst case where every vertex moves in
-  every shape;
-* the demo target (Demosthenes, resources/demo) with the same kind of deltas for the full
-  export job (glb, OBJ+PLY frames, MP4, curves) of the six emotion clips (30 frames at 24 fps);
-* evaluation: 55 shapes on 10k, 50k (nefertiti) and 1M vertices, one frame into a
-  preallocated output, with every vertex moving in every shape (worst case) and with only a
-  40 % face region moving; all 55 weights non-zero, and the weights of the six emotion clips
-  (2-7 AUs, up to 13 shapes active per frame, as when scrubbing a clip).
+Targets and deltas:
+* 50k target: the nefertiti bust (49,971 vertices, 99,938 triangles) from ../shared/data,
+  registered with its landmark file (tests/data/landmarks), every source shape and AU
+  transferred and mapped onto it (``faceapp run``'s shapes: 55 + 68 = 123); the glb is timed
+  with all 123 and with the 55 source shapes;
+* the demo target (Demosthenes, resources/demo, its landmark file), lips and lids cut open as
+  ``faceapp demo`` does, with its real 123 shapes for the full export job (glb, OBJ+PLY frames,
+  MP4, curves) of the six emotion clips (30 frames at 24 fps);
+* evaluation: the real nefertiti deltas, and the same subsampled to 10k vertices and tiled to
+  1M (the moving fraction and shape count kept), one frame into a preallocated output, with
+  all weights non-zero and with the weights of the six emotion clips (as when scrubbing).
+``--synthetic``: 55 synthetic shapes, each moving a smooth patch of 5-30 % of the vertices,
+plus the worst case where every vertex moves in every shape (the earlier measurements).
 Goals: glb <= 5 s for 50k vertices with all shapes and six clips; evaluation >= 60 fps at 50k.
 """
 
@@ -67,6 +70,34 @@ def patch_deltas(vertices: np.ndarray, k: int, seed: int = 0, dense: bool = Fals
     return deltas
 
 
+def real_shapes(target_path, landmarks_path, cut: bool = False):
+    """(target mesh (cut when asked), shape names, (k, N, 3) float32 deltas): every source shape
+    and AU transferred onto a registered target, as ``faceapp run`` computes them."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import cut_target_openings, transfer_to_target
+
+    template = load_template()
+    mesh = load_mesh(target_path).mesh
+    landmarks = read_landmarks(landmarks_path, known_names=template.landmark_names)
+    result = run_registration(mesh, landmarks, None, template).result
+    sides = None
+    if cut:
+        opened = cut_target_openings(mesh, result.dense, template, face_size=result.face_size)
+        mesh, sides = opened.mesh, opened.sides
+    transfer = transfer_to_target(mesh, result.dense, template, face_size=result.face_size, quality=False,
+                                  target_sides=sides)
+    return mesh, list(transfer.names), transfer.target_deltas
+
+
+def resized_deltas(deltas: np.ndarray, n: int, seed: int = 4) -> np.ndarray:
+    """(k, n, 3) float32: real deltas subsampled (n < N) or tiled (n > N) to n vertices."""
+    rng = np.random.default_rng(seed)
+    count = deltas.shape[1]
+    index = rng.choice(count, n, replace=False) if n <= count else np.resize(rng.permutation(count), n)
+    return np.ascontiguousarray(deltas[:, index])
+
+
 def clip_weights(shape_names):
     clips = load_emotions()
     return clips, {name: clip_shape_weights(clip, shape_names) for name, clip in clips.items()}
@@ -81,11 +112,15 @@ def time_best(function, repeats: int) -> float:
     return best
 
 
-def bench_glb(rows, mesh, shape_names, animations):
+def bench_glb(rows, mesh, shape_names, animations, real=None):
     from faceapp.io.export_gltf import build_glb
 
-    for label, dense in (("sparse patches", False), ("every vertex moves", True)):
-        deltas = patch_deltas(mesh.vertices, len(shape_names), seed=1, dense=dense)
+    cases = (("sparse patches", False), ("every vertex moves", True)) if real is None else real
+    for label, dense in cases:
+        if isinstance(dense, tuple):
+            shape_names, deltas, animations = dense
+        else:
+            deltas = patch_deltas(mesh.vertices, len(shape_names), seed=1, dense=dense)
         with tempfile.TemporaryDirectory() as folder:
             from faceapp.io.export_gltf import write_glb
 
@@ -97,16 +132,23 @@ def bench_glb(rows, mesh, shape_names, animations):
                      f"{seconds:.2f} s", f"{size / 1e6:.1f} MB; build only {build:.2f} s; goal <= 5 s"))
 
 
-def bench_evaluation(rows, shape_names, clip_tracks, nefertiti):
+def bench_evaluation(rows, shape_names, clip_tracks, nefertiti, real_deltas=None):
     rng = np.random.default_rng(2)
     clip_frames = np.concatenate([w for _, w in clip_tracks.values()])
     active = (clip_frames != 0).sum(axis=1)
     all_weights = rng.uniform(0.1, 1.0, len(shape_names))
     for label, n in (("10k", 10_000), ("50k", nefertiti.n_vertices), ("1M", 1_000_000)):
         neutral = nefertiti.vertices if n == nefertiti.n_vertices else rng.normal(size=(n, 3))
-        for case, kwargs in (("every vertex moves", dict(dense=True)),
-                             ("a face region of 40 % moves", dict(region=0.4))):
-            evaluator = BlendshapeEvaluator(neutral, patch_deltas(neutral, len(shape_names), seed=5, **kwargs))
+        if real_deltas is not None:
+            moving = float((np.abs(real_deltas).max(axis=(0, 2)) > 0).mean())
+            cases = ((f"real transferred shapes ({100 * moving:.0f} % of the vertices move)",
+                      lambda: resized_deltas(real_deltas, n)),)
+        else:
+            cases = (("every vertex moves", lambda: patch_deltas(neutral, len(shape_names), seed=5, dense=True)),
+                     ("a face region of 40 % moves", lambda: patch_deltas(neutral, len(shape_names), seed=5,
+                                                                          region=0.4)))
+        for case, make in cases:
+            evaluator = BlendshapeEvaluator(neutral, make())
             out = np.empty((n, 3), np.float32)
             repeats = 5 if n >= 1_000_000 else 40
             dense = time_best(lambda: evaluator.frame(all_weights, out=out), repeats)
@@ -124,9 +166,14 @@ def bench_evaluation(rows, shape_names, clip_tracks, nefertiti):
             del evaluator
 
 
-def bench_demo(rows, shape_names, quick: bool):
-    demo = load_mesh(faceapp.resources_dir() / "demo" / "demosthenes.obj").mesh
-    deltas = patch_deltas(demo.vertices, len(shape_names), seed=3)
+def bench_demo(rows, shape_names, quick: bool, real: bool = False):
+    if real:
+        demo, shape_names, deltas = real_shapes(faceapp.resources_dir() / "demo" / "demosthenes.obj",
+                                                faceapp.resources_dir() / "demo" / "demosthenes_landmarks.json",
+                                                cut=True)
+    else:
+        demo = load_mesh(faceapp.resources_dir() / "demo" / "demosthenes.obj").mesh
+        deltas = patch_deltas(demo.vertices, len(shape_names), seed=3)
     clips = load_emotions()
     formats = [f for f in EXPORT_FORMATS if not (quick and f == "video")]
     with tempfile.TemporaryDirectory() as folder:
@@ -135,7 +182,7 @@ def bench_demo(rows, shape_names, quick: bool):
                                   video_size=(360, 360))
         total = time.perf_counter() - start
     for name in ("evaluate", *formats):
-        rows.append((f"demo target ({demo.n_vertices} vertices), 6 clips x 30 frames: {name}",
+        rows.append((f"demo target ({demo.n_vertices} vertices, {len(shape_names)} shapes), 6 clips x 30 frames: {name}",
                      f"{result.seconds[name]:.2f} s", ""))
     rows.append((f"demo target: whole export job ({', '.join(formats)})", f"{total:.2f} s", ""))
 
@@ -143,14 +190,26 @@ def bench_demo(rows, shape_names, quick: bool):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the video renders")
+    parser.add_argument("--synthetic", action="store_true", help="synthetic deltas (no registration)")
     args = parser.parse_args(argv)
     shape_names = load_template().coarse.shape_names
-    nefertiti = load_mesh(faceapp.shared_data_dir() / "targets" / "nefertiti" / "nefertiti.obj").mesh
+    nefertiti_path = faceapp.shared_data_dir() / "targets" / "nefertiti" / "nefertiti.obj"
+    nefertiti = load_mesh(nefertiti_path).mesh
     clips, tracks = clip_weights(shape_names)
     rows: list[tuple[str, str, str]] = []
-    bench_glb(rows, nefertiti, shape_names, tracks)
-    bench_evaluation(rows, shape_names, tracks, nefertiti)
-    bench_demo(rows, shape_names, args.quick)
+    if args.synthetic:
+        bench_glb(rows, nefertiti, shape_names, tracks)
+        bench_evaluation(rows, shape_names, tracks, nefertiti)
+    else:
+        landmarks = Path(__file__).resolve().parent.parent / "tests" / "data" / "landmarks" / "nefertiti.json"
+        mesh, names, deltas = real_shapes(nefertiti_path, landmarks)
+        _, all_tracks = clip_weights(names)
+        source = [names.index(n) for n in shape_names]
+        bench_glb(rows, mesh, names, all_tracks, real=(
+            (f"real: every shape and AU ({len(names)})", (names, deltas, all_tracks)),
+            (f"real: the {len(shape_names)} source shapes", (list(shape_names), deltas[source], tracks))))
+        bench_evaluation(rows, shape_names, tracks, mesh, real_deltas=deltas[source])
+    bench_demo(rows, shape_names, args.quick, real=not args.synthetic)
     load = os.getloadavg()
     rows.append(("machine load average over 1 / 5 / 15 minutes (cores: %d)" % os.cpu_count(),
                  f"{load[0]:.1f}", f"{load[1]:.1f} / {load[2]:.1f}; figures are noisy when this exceeds the cores"))

@@ -63,7 +63,7 @@ def test_fallback_when_no_view_finds_a_face(identity, template):
     assert proposal.sources == ("fit",) * 44
     assert proposal.names == tuple(template.landmark_names)
     errors = _errors(proposal.positions, truth)
-    # measured: median 0.5%, max 1.5% of the face size
+    # measured: median 0.6%, max 2.4% of the face size
     assert np.median(errors) < 0.015
     assert errors.max() < 0.05
     assert np.all((proposal.confidence > 0) & (proposal.confidence <= 1))
@@ -93,7 +93,7 @@ def test_detector_switched_off_on_a_partial_point_cloud(identity, template):
     proposal = propose_landmarks(cloud, detector=False, template=template)
     assert proposal.sources == ("fit",) * 44
     errors = _errors(proposal.positions, truth)
-    # measured: median 0.8%, max 1.9% of the face size
+    # measured: median 0.7%, max 3.3% of the face size
     assert np.median(errors) < 0.02
     assert errors.max() < 0.06
     from scipy.spatial import cKDTree
@@ -140,11 +140,11 @@ def test_fit_check_corrects_a_displaced_detector_landmark(target_file, template,
     fit = landmark_fit(index, template, detected, confidence ** 2)
     positions, combined, sources = combine_landmarks(detected, confidence, fit)
     assert sources[corner] == "fit" and sources[0] == "detector+fit"
-    assert _errors(positions, truth)[corner] < 0.04          # back near the true corner
+    assert _errors(positions, truth)[corner] < 0.04          # 11.6% -> 2.4%: back near the true corner
     confidence[corner] = 0.9        # claimed confident, yet it disagrees with the rest: flagged
     fit = landmark_fit(index, template, detected, confidence ** 2)
     _, combined, _ = combine_landmarks(detected, confidence, fit)
-    assert combined[corner] < 0.5
+    assert combined[corner] < 0.5                            # measured 0.09 (median 0.80)
     assert np.median(combined) > 0.7
 
 
@@ -198,10 +198,11 @@ def test_refine_proposal_carries_the_neighbours_along(identity, template):
     others = mouth & ~np.isin(np.array(names), corners)
     before = _errors(proposed, truth)
     after = _errors(refined.positions, truth)
-    # measured: the other 10 lip landmarks' mean error 6.0% -> 1.6%, eyes and brows within 0.3%
-    assert after[others].mean() < 0.5 * before[others].mean()
-    moved_down = (refined.positions[others] - proposed[others]) @ up
-    assert np.all(moved_down > 0.02 * size)                   # every one moved up, with the corners
+    # measured: the other 10 lip landmarks' mean error 6.5% -> 0.5%, each moved up >= 5.1%;
+    # eyes and brows changed by at most 0.8%
+    assert after[others].mean() < 0.3 * before[others].mean()
+    moved_up = (refined.positions[others] - proposed[others]) @ up
+    assert np.all(moved_up > 0.02 * size)                   # every one moved up, with the corners
     far = np.array([n.startswith(("eye_", "brow_")) for n in names])
     assert np.abs(after[far] - before[far]).max() < 0.02
     assert set(refined.sources) == {"user", "fit"}
