@@ -75,7 +75,7 @@ def test_minimal_and_partial_files_from_other_tools(tmp_path):
 
 
 BAD_FILES = {
-    "not json": ("{not json", "not valid JSON"),
+    "not json": ("{not json", "corrupt landmark file (invalid JSON at line 1, column 2"),
     "not an object": ("[1, 2]", "JSON object"),
     "wrong format": ('{"format": "other", "version": 1, "landmarks": []}', "not a faceapp landmark file"),
     "wrong version": ('{"format": "faceapp-landmarks", "version": 2, "landmarks": []}', "version 2"),

@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from faceapp.core.rigid import Similarity
+from faceapp.core.steps import drain
 from faceapp.core.types import FloatArray, as_finite_points
 
 #: the fit's stiffness schedule: stiff steps only (a smooth, robust warp; the read-off
@@ -240,11 +241,7 @@ def _register(index, landmarks, template, options, weights):
         schedule = tuple(ScheduleStep(s.stiffness, s.landmark_weight / divisor, s.max_iterations)
                          for s in options.coarse_schedule)
         generator = register_iter(index, targets, repeated, replace(options, coarse_schedule=schedule))
-    while True:
-        try:
-            next(generator)
-        except StopIteration as stop:
-            return stop.value
+    return drain(generator)
 
 
 def _neighbourhoods(template) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ or stop iterating) and returns a :class:`RegistrationResult` (``StopIteration.va
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -932,11 +932,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
 def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,
              on_step=None, *, landmark_weights=None) -> RegistrationResult:
     """Run :func:`register_iter` to the end (calling ``on_step(step)`` per iteration) and return its result."""
-    generator = register_iter(index, target_landmarks, template, options, landmark_weights=landmark_weights)
-    while True:
-        try:
-            step = next(generator)
-        except StopIteration as stop:
-            return stop.value
-        if on_step is not None:
-            on_step(step)
+    from faceapp.core.steps import drain
+
+    return drain(register_iter(index, target_landmarks, template, options, landmark_weights=landmark_weights),
+                 on_step)

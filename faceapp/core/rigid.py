@@ -38,6 +38,22 @@ def _pairs(source, target, weights):
     return s, t, _weights(weights, len(s))
 
 
+def _freeze_fields(instance, **shapes) -> None:
+    """Store each named field of a frozen dataclass as a read-only float64 array of its shape."""
+    for name, shape in shapes.items():
+        value = np.array(getattr(instance, name), dtype=np.float64).reshape(shape)
+        value.flags.writeable = False
+        object.__setattr__(instance, name, value)
+
+
+def _homogeneous(linear, translation) -> FloatArray:
+    """(4, 4) float: the homogeneous matrix of ``x -> linear @ x + translation``."""
+    m = np.eye(4)
+    m[:3, :3] = linear
+    m[:3, 3] = translation
+    return m
+
+
 @dataclass(frozen=True, eq=False)
 class Similarity:
     """``x -> scale * rotation @ x + translation`` (a proper rotation: det = +1).
@@ -52,13 +68,8 @@ class Similarity:
     translation: FloatArray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
-        rotation = np.array(self.rotation, dtype=np.float64).reshape(3, 3)
-        translation = np.array(self.translation, dtype=np.float64).reshape(3)
-        rotation.flags.writeable = False
-        translation.flags.writeable = False
         object.__setattr__(self, "scale", float(self.scale))
-        object.__setattr__(self, "rotation", rotation)
-        object.__setattr__(self, "translation", translation)
+        _freeze_fields(self, rotation=(3, 3), translation=(3,))
 
     @classmethod
     def from_matrix(cls, matrix) -> "Similarity":
@@ -96,10 +107,7 @@ class Similarity:
     @property
     def matrix(self) -> FloatArray:
         """(4, 4) float homogeneous matrix."""
-        m = np.eye(4)
-        m[:3, :3] = self.linear
-        m[:3, 3] = self.translation
-        return m
+        return _homogeneous(self.linear, self.translation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,12 +122,7 @@ class Affine:
     translation: FloatArray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
-        linear = np.array(self.linear, dtype=np.float64).reshape(3, 3)
-        translation = np.array(self.translation, dtype=np.float64).reshape(3)
-        linear.flags.writeable = False
-        translation.flags.writeable = False
-        object.__setattr__(self, "linear", linear)
-        object.__setattr__(self, "translation", translation)
+        _freeze_fields(self, linear=(3, 3), translation=(3,))
 
     @classmethod
     def from_similarity(cls, similarity: Similarity) -> "Affine":
@@ -151,10 +154,7 @@ class Affine:
     @property
     def matrix(self) -> FloatArray:
         """(4, 4) float homogeneous matrix."""
-        m = np.eye(4)
-        m[:3, :3] = self.linear
-        m[:3, 3] = self.translation
-        return m
+        return _homogeneous(self.linear, self.translation)
 
 
 def similarity_from_points(source, target, weights=None) -> Similarity:

@@ -56,7 +56,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from faceapp.core.rigid import Affine, Similarity, affine_from_points, similarity_from_points
+from faceapp.core.rigid import Similarity, affine_from_points, similarity_from_points
 from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
 
 METHODS = ("copy", "paper", "localmap", "sumner")

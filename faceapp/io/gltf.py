@@ -25,7 +25,7 @@ import numpy as np
 from faceapp.core.mesh import Mesh
 from faceapp.errors import EmptyMeshError, MeshFileError, MeshFormatError, MeshWriteError, TruncatedMeshError
 from faceapp.io.memory import check_memory
-from faceapp.io.validation import build_mesh, check_finite, offsets_from_sizes
+from faceapp.io.validation import build_mesh, check_finite
 
 _COMPONENTS = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}

@@ -19,6 +19,7 @@ import numpy as np
 
 from faceapp.core.landmarks import LandmarkSet
 from faceapp.errors import LandmarkError
+from faceapp.io.json_files import read_json_document
 
 FORMAT = "faceapp-landmarks"
 VERSION = 1
@@ -94,24 +95,7 @@ def parse_landmarks(document, path="<landmarks>", known_names=None) -> LandmarkS
 def read_landmarks(path, known_names=None) -> LandmarkSet:
     """Read a landmark file; ``known_names`` (e.g. the template's 44) rejects unknown names."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
-    except IsADirectoryError:
-        raise _fail(path, "is a folder, not a landmark file") from None
-    except OSError as error:
-        raise _fail(path, f"cannot read: {error.strerror or error}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as error:
-        raise _fail(path, f"not UTF-8 text (byte {error.start})") from None
-    try:
-        document = json.loads(text, parse_constant=lambda c: float(c))
-    except json.JSONDecodeError as error:
-        raise _fail(path, f"not valid JSON (line {error.lineno}, column {error.colno}: {error.msg})") from None
-    except RecursionError:
-        raise _fail(path, "JSON nested too deeply") from None
+    document = read_json_document(path, "landmark file", _fail)
     return parse_landmarks(document, path, known_names)
 
 

@@ -305,10 +305,9 @@ def read_ply_elements(data: bytes, path) -> tuple[PlyHeader, dict[str, dict], li
     body = len(data) - header.body_start
     for element in header.elements:  # the counts must fit the file before anything is allocated
         if order is None:
-            need, unit = element.count * len(element.properties) * 2 - 1, "bytes of numbers"
+            need = element.count * len(element.properties) * 2 - 1
         else:
-            need, unit = element.count * sum(np.dtype(p.count_dtype or p.dtype).itemsize
-                                             for p in element.properties), "bytes"
+            need = element.count * sum(np.dtype(p.count_dtype or p.dtype).itemsize for p in element.properties)
         if need > body:
             raise _truncated(path, element, format_bytes(need), format_bytes(max(body, 0)), "")
     estimate = sum(e.count * max(len(e.properties), 1) * 8 for e in header.elements)

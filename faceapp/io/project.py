@@ -29,7 +29,6 @@ Every problem raises :class:`faceapp.errors.ProjectError` with a one-line reason
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import uuid
@@ -42,6 +41,7 @@ import numpy as np
 
 from faceapp.core.landmarks import LandmarkSet
 from faceapp.errors import EmotionSetError, LandmarkError, ProjectError
+from faceapp.io.json_files import read_json_document
 
 PROJECT_FORMAT = "faceapp-project"
 PROJECT_VERSION = 1
@@ -343,23 +343,7 @@ def parse_project(document, path) -> ProjectData:
 def read_project(path) -> ProjectData:
     """Read a project file (and its results sidecar); ProjectError with the reason if unusable."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
-    except IsADirectoryError:
-        raise _fail(path, "is a folder, not a project file") from None
-    except OSError as error:
-        raise _fail(path, f"cannot read: {error.strerror or error}") from None
-    try:
-        document = json.load(io.TextIOWrapper(io.BytesIO(data), encoding="utf-8-sig"))
-    except UnicodeDecodeError as error:
-        raise _fail(path, f"not a project file (not UTF-8 text at byte {error.start})") from None
-    except json.JSONDecodeError as error:
-        raise _fail(path, f"corrupt project file (invalid JSON at line {error.lineno}, column {error.colno}: "
-                          f"{error.msg})") from None
-    except RecursionError:
-        raise _fail(path, "corrupt project file (JSON nested too deeply)") from None
+    document = read_json_document(path, "project file", _fail)
     return parse_project(document, path)
 
 

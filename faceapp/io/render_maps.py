@@ -9,6 +9,8 @@ the grid and writes a PNG atomically. pyvista is used off screen only (no Qt, no
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from faceapp.core.mesh import Mesh
@@ -77,7 +79,7 @@ def render_mesh(mesh: Mesh, positions=None, colors=None, *, front=(0, 0, 1), up=
 
 
 def write_deviation_maps(path, names, source_mesh: Mesh, source_deltas, target_mesh: Mesh, target_deltas, *,
-                         source_view=None, target_view=None, size: int = 300) -> "Path":
+                         source_view=None, target_view=None, size: int = 300) -> Path:
     """Write the paper's figure 6 for ``names``: rows source, target, source map, target map.
 
     source_deltas : (k, n, 3) float on ``source_mesh``; target_deltas: (k, N, 3) on ``target_mesh``

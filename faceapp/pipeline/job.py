@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import faceapp
+from faceapp.core.steps import drain
 from faceapp.errors import Cancelled, JobSettingsError
 
 STAGES = ("load", "landmarks", "register", "transfer", "export")
@@ -460,18 +461,15 @@ def _register_stage(job: _Job, state: dict, given: bool) -> str:
                                     load_seconds=job.timings.get("load", 0.0),
                                     landmarks_path=job.report["landmarks"].get("path"))
         count = 0
-        while True:
-            try:
-                step = next(generator)
-            except StopIteration as stop:
-                registration = stop.value
-                break
-            if job.cancel is not None and job.cancel():
-                generator.close()
-                job.check()
+
+        def on_step(step):
+            nonlocal count
+            job.check()
             count += 1
             job.progress(min(0.95, count / expected), f"{step.stage} {step.level} iteration {step.iteration}",
                          step)
+
+        registration = drain(generator, on_step)
         state["registration"] = registration
     job.check()
     write_registration(job.staging / REGISTRATION_FOLDER, registration, template)

@@ -33,7 +33,7 @@ import numpy as np
 
 from faceapp.core.landmark_detection import (DetectionResult, NoFaceFoundError, Observation, OrthoView,
                                              map_landmarks, search_views)
-from faceapp.core.landmark_fit import SOURCE_BOTH, SOURCE_DETECTOR, SOURCE_FIT, LandmarkFit
+from faceapp.core.landmark_fit import SOURCE_DETECTOR, SOURCE_FIT, LandmarkFit
 from faceapp.core.mesh import Mesh
 
 SOURCE_USER = "user"

@@ -298,14 +298,9 @@ def _options_json(options) -> dict:
 
 def run_registration(target, landmarks, options=None, template=None, on_step=None, **kwargs) -> TargetRegistration:
     """Drain :func:`register_target` (calling ``on_step(step)`` per iteration) and return its result."""
-    generator = register_target(target, landmarks, options, template, **kwargs)
-    while True:
-        try:
-            step = next(generator)
-        except StopIteration as stop:
-            return stop.value
-        if on_step is not None:
-            on_step(step)
+    from faceapp.core.steps import drain
+
+    return drain(register_target(target, landmarks, options, template, **kwargs), on_step)
 
 
 def write_registration(out_dir, registration: TargetRegistration, template=None) -> dict:

@@ -30,7 +30,7 @@ def _print_template(summary: dict, as_json: bool) -> None:
           f"({summary['coarse_triangles']} / {summary['dense_triangles']} triangles)")
     for level, path in summary["neutral_meshes"].items():
         print(f"  {level} neutral: {path}")
-    print(f"  openings (coarse vertices): " + ", ".join(f"{k} {v}" for k, v in summary["openings"].items()))
+    print("  openings (coarse vertices): " + ", ".join(f"{k} {v}" for k, v in summary["openings"].items()))
     print(f"  {len(summary['landmarks'])} landmarks: " + ", ".join(l["name"] for l in summary["landmarks"]))
     print(f"  {len(summary['shapes'])} source shapes")
     print(f"  {len(summary['aus'])} AU entries:")
