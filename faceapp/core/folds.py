@@ -78,8 +78,6 @@ def untangle(vertices, rest_vertices, triangles, *, normals=None, min_area_ratio
     returns       : ((n, 3) float untangled vertices, {"before", "after": flipped counts,
                     "moved": vertices moved, "rounds": solves run})
     """
-    from faceapp.core.nonrigid import edge_operator, uniform_laplacian
-
     x = as_finite_points(vertices, "vertices").copy()
     rest = as_finite_points(rest_vertices, "rest vertices")
     f = as_triangles(triangles, len(x), "triangles")
@@ -91,17 +89,67 @@ def untangle(vertices, rest_vertices, triangles, *, normals=None, min_area_ratio
             raise ValueError("normals must have one row per vertex")
     ref_normals, ref_area = reference_normals(rest, x, f)
     target_area = max(min_area_ratio, 1e-6) * ref_area
-    flipped = signed_areas(x, f, ref_normals) <= 0
+    areas = signed_areas(x, f, ref_normals)
+    flipped = areas <= 0
     info = {"before": int(flipped.sum()), "after": int(flipped.sum()), "moved": 0, "rounds": 0}
     if not flipped.any():
         return x, info
+    # work on the part of the mesh the growing free region can reach (plus a ring for the
+    # Laplacian rows): a 50k-vertex scan with one fold costs what a small patch costs
+    rounds = max(int(rounds), 1)
+    # each round frees the folds' vertices (which may lie one ring beyond the last free region)
+    # plus its rings; two more rings hold the Laplacian rows and the triangles touching them
+    reach = sum(max(int(rings), 1) * 2 ** k + 1 for k in range(rounds)) + 2
+    crop = _rings_around(f, len(x), np.unique(f[(areas <= target_area) | flipped]), reach)
+    inside = crop[f].all(axis=1)
+    remap = np.full(len(x), -1, np.int64)
+    remap[crop] = np.arange(np.count_nonzero(crop))
+    sub_x, rounds_run = _untangle_patch(x[crop], remap[f[inside]], ref_normals[inside], target_area[inside],
+                                        None if normals is None else normals[crop], rings, rounds, stay, plane,
+                                        smooth, barrier, max_iterations)
+    original = x.copy()
+    x[crop] = sub_x
+    info["rounds"] = rounds_run
+    info["after"] = int((signed_areas(x, f, ref_normals) <= 0).sum())
+    scale = float(np.linalg.norm(np.ptp(x, axis=0))) or 1.0
+    info["moved"] = int(np.count_nonzero(np.linalg.norm(x - original, axis=1) > 1e-12 * scale))
+    return x, info
+
+
+def _rings_around(triangles, n_vertices: int, seeds, rings: int) -> np.ndarray:
+    """(n,) bool: the vertices within ``rings`` edge rings of ``seeds`` (vertex indices)."""
+    import scipy.sparse as sp
+
+    a = np.concatenate([triangles[:, 0], triangles[:, 1], triangles[:, 2]])
+    b = np.concatenate([triangles[:, 1], triangles[:, 2], triangles[:, 0]])
+    adjacency = sp.coo_matrix((np.ones(2 * len(a)), (np.r_[a, b], np.r_[b, a])),
+                              shape=(n_vertices, n_vertices)).tocsr()
+    region = np.zeros(n_vertices, bool)
+    region[seeds] = True
+    for _ in range(rings):
+        grown = region | (adjacency @ region.astype(np.float64) > 0)
+        if grown.sum() == region.sum():
+            break
+        region = grown
+    return region
+
+
+def _untangle_patch(x, f, ref_normals, target_area, normals, rings, rounds, stay, plane, smooth, barrier,
+                    max_iterations) -> tuple[FloatArray, int]:
+    """:func:`untangle` on a patch (its vertices ``x`` (m, 3), triangles ``f`` and their reference
+    normals and target areas); (the patch's new vertices, solves run)."""
+    from faceapp.core.nonrigid import edge_operator, uniform_laplacian
+
+    x = x.copy()
     g, pairs = edge_operator(f, len(x))
     h = float(np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1).mean())
     adjacency = (abs(g.T) @ abs(g)).tocsr()
     laplacian = uniform_laplacian(f, len(x))
     original = x.copy()
+    flipped = signed_areas(x, f, ref_normals) <= 0
     free_rings = max(int(rings), 0)
-    for round_index in range(max(int(rounds), 1)):
+    rounds_run = 0
+    for round_index in range(rounds):
         low = signed_areas(x, f, ref_normals) <= target_area
         region = np.zeros(len(x))
         region[np.unique(f[low | flipped])] = 1.0
@@ -116,14 +164,12 @@ def untangle(vertices, rest_vertices, triangles, *, normals=None, min_area_ratio
         problem = _FoldProblem(x, free, original[free], None if normals is None else normals[free], lap, f[touching],
                                ref_normals[touching], target_area[touching], h, stay, plane, smooth, barrier)
         x[free] = problem.solve(x[free], max_iterations)
-        info["rounds"] = round_index + 1
+        rounds_run = round_index + 1
         flipped = signed_areas(x, f, ref_normals) <= 0
         if not flipped.any():
             break
         free_rings = max(2 * free_rings, 1)
-    info["after"] = int(flipped.sum())
-    info["moved"] = int(np.count_nonzero(np.linalg.norm(x - original, axis=1) > 1e-9 * h))
-    return x, info
+    return x, rounds_run
 
 
 class _FoldProblem:
