@@ -193,6 +193,15 @@ def similarity_from_points(source, target, weights=None) -> Similarity:
     return Similarity(scale, rotation, translation)
 
 
+def _clamped_stretches(linear, prior_affine: "Affine", max_stretch: float) -> FloatArray:
+    """(3, 3) float: ``linear`` with its singular values clamped to [1/max_stretch, max_stretch]
+    times the prior's scale (the cube root of its determinant)."""
+    u, sigma, vt = np.linalg.svd(linear)
+    prior_scale = float(np.cbrt(np.linalg.det(prior_affine.linear)))
+    sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
+    return (u * sigma) @ vt
+
+
 def affine_from_points(source, target, weights=None, prior: Similarity | Affine | None = None,
                        regularization: float = 0.0, max_stretch: float = 2.0) -> Affine:
     """The affine map minimising ``sum_i w_i |A source_i + b - target_i|^2 + R(A)``.
@@ -225,10 +234,7 @@ def affine_from_points(source, target, weights=None, prior: Similarity | Affine 
     linear = np.linalg.solve(system.T, (ts + lam * prior_affine.linear).T).T
     if np.linalg.det(linear) <= 0:
         return prior_affine
-    u, sigma, vt = np.linalg.svd(linear)
-    prior_scale = float(np.cbrt(np.linalg.det(prior_affine.linear)))
-    sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
-    linear = (u * sigma) @ vt
+    linear = _clamped_stretches(linear, prior_affine, max_stretch)
     return Affine(linear, mu_t - linear @ mu_s)
 
 
@@ -295,10 +301,7 @@ def affine_point_to_plane(source, target, normals, weights=None, landmark_source
     linear = theta[:9].reshape(3, 3) / spread
     if np.linalg.det(linear) <= 0:
         return prior_affine
-    u, sigma, vt = np.linalg.svd(linear)
-    prior_scale = float(np.cbrt(np.linalg.det(prior_affine.linear)))
-    sigma = np.clip(sigma, prior_scale / max_stretch, prior_scale * max_stretch)
-    linear = (u * sigma) @ vt
+    linear = _clamped_stretches(linear, prior_affine, max_stretch)
     # b' = A centre + b  ->  b = theta[9:] - A centre (with the clipped A; translation refitted
     # so that the weighted landmark/plane centroid stays where the solve put it)
     translation = theta[9:] - linear @ centre

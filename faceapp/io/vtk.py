@@ -290,12 +290,7 @@ def read_vtk(data: bytes, path) -> tuple[Mesh, list[str]]:
         if len(strips):
             flats.append(strips.ravel())
             sizes.append(np.full(len(strips), 3))
-    face_vertices = np.concatenate(flats) if flats else np.zeros(0, np.int64)
-    sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
-    small = sizes < 3
-    if small.any():
-        warnings.append(f"dropped {int(small.sum())} degenerate face(s) with fewer than 3 corners")
-        face_vertices, sizes = face_vertices[np.repeat(~small, sizes)], sizes[~small]
+    face_vertices, sizes = _joined_faces(flats, sizes, warnings)
     attributes = _point_attributes(point_store, face_vertices, warnings)
     mesh = build_mesh(path, points, face_vertices, offsets_from_sizes(sizes),
                       describe=lambda i: f"polygon {i}", **attributes)
@@ -477,12 +472,7 @@ def read_vtp(data: bytes, path) -> tuple[Mesh, list[str]]:
         sizes.append(np.full(len(triangles), 3))
     if polydata.GetLines() is not None and polydata.GetLines().GetNumberOfCells():
         warnings.append(f"skipped {polydata.GetLines().GetNumberOfCells()} line cell(s)")
-    face_vertices = np.concatenate(flats) if flats else np.zeros(0, np.int64)
-    sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
-    small = sizes < 3
-    if small.any():
-        warnings.append(f"dropped {int(small.sum())} degenerate face(s) with fewer than 3 corners")
-        face_vertices, sizes = face_vertices[np.repeat(~small, sizes)], sizes[~small]
+    face_vertices, sizes = _joined_faces(flats, sizes, warnings)
     point_data = polydata.GetPointData()
     store: dict = {}
     scalars = point_data.GetScalars()
@@ -550,3 +540,15 @@ def write_vtp(mesh: Mesh, path, fmt: str = "vtp", binary: bool = True) -> list[s
     if not writer.Write():
         raise MeshWriteError(f"{path}: VTK could not write the file")
     return warnings
+
+
+def _joined_faces(flats, sizes, warnings) -> tuple[np.ndarray, np.ndarray]:
+    """(flat corner indices, (f,) corner counts) of the faces gathered per cell block, faces with
+    fewer than 3 corners dropped (with a warning)."""
+    face_vertices = np.concatenate(flats) if flats else np.zeros(0, np.int64)
+    sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+    small = sizes < 3
+    if small.any():
+        warnings.append(f"dropped {int(small.sum())} degenerate face(s) with fewer than 3 corners")
+        face_vertices, sizes = face_vertices[np.repeat(~small, sizes)], sizes[~small]
+    return face_vertices, sizes
