@@ -10,8 +10,10 @@ Measures:
   and drawn (goal < 50 ms);
 - scrubbing: after a real fit and expression transfer on the target (its hand-checked
   landmarks), the frame rate of dragging the timeline's scrubber over the happiness clip
-  (every scrubber step is a frame request; the throttle draws the newest), and the cost of one
-  drawn frame split into evaluation (55 shapes + AUs, indirect), normals and render
+  (the scrubber held down as a mouse drag holds it, so frames draw the playback proxy; every
+  scrubber step is a frame request; the throttle draws the newest), the time from releasing
+  the scrubber to the full-resolution frame drawn, and the cost of one drawn frame, proxy and
+  full, split into evaluation (shapes + AUs, indirect), normals and render
   (goal >= 30 fps at 50k vertices).
 
 The renderer is whatever OpenGL the display gives: under Xvfb that is Mesa's software
@@ -110,6 +112,7 @@ def in_window(target: str) -> dict:
                 clicks.append(window.landmarking.last_click_seconds)
             window.landmarking.last_click_seconds = None
         out["clicks"] = clicks
+        out["overlay_only"] = window.scene.overlay.fast_renders
         out["placed"] = len(window.project.landmarks.placed())
 
         window.select_step("fit")
@@ -128,7 +131,11 @@ def in_window(target: str) -> dict:
         scrubber, throttle = window.timeline_bar.scrubber, window.timeline_bar.throttle
         from PySide6.QtWidgets import QApplication
 
+        animator, scene = window.animator, window.scene
+        out["proxy_vertices"] = animator.proxy.n_vertices if animator.proxy is not None else 0
+        out["proxy_triangles"] = len(animator.proxy.triangles) if animator.proxy is not None else 0
         drawn0 = throttle.calls
+        scrubber.setSliderDown(True)  # what a mouse press on the handle does
         started = time.perf_counter()
         sweeps = 4
         for sweep in range(sweeps):  # a user dragging back and forth: one value per mouse move
@@ -138,25 +145,40 @@ def in_window(target: str) -> dict:
                 QApplication.processEvents()
         wait_until(lambda: not throttle._timer.isActive(), 30)
         elapsed = time.perf_counter() - started
+        out["scrub_proxy_shown"] = scene.proxy_shown
         out["scrub_requests"] = sweeps * clip.frames
         out["scrub_drawn"] = throttle.calls - drawn0
         out["scrub_seconds"] = elapsed
-        # one drawn frame, split
-        animator, scene = window.animator, window.scene
-        evaluate, normals, render = [], [], []
-        for frame in range(clip.frames):
-            t0 = time.perf_counter()
-            vertices = animator.clip_frame(clip, frame)
-            t1 = time.perf_counter()
-            scene.target_polydata.points[:] = vertices
-            scene.target_polydata.point_data["Normals"][:] = scene._normals(vertices)
-            t2 = time.perf_counter()
-            window.viewport.render()
-            t3 = time.perf_counter()
-            evaluate.append(t1 - t0)
-            normals.append(t2 - t1)
-            render.append(t3 - t2)
-        out["evaluate"], out["normals"], out["render"] = evaluate, normals, render
+        released = time.perf_counter()
+        scrubber.setSliderDown(False)  # the release: the full-resolution frame
+        wait_until(lambda: not scene.proxy_shown and not throttle._timer.isActive(), 30)
+        out["release_seconds"] = time.perf_counter() - released
+        # one drawn frame, split (full resolution and proxy)
+        from faceapp.gui.scene import display_normals
+
+        for kind in ("full", "proxy"):
+            evaluate, normals, render = [], [], []
+            if kind == "proxy" and animator.proxy is None:
+                out[kind] = None
+                continue
+            for frame in range(clip.frames):
+                t0 = time.perf_counter()
+                if kind == "full":
+                    vertices = animator.clip_frame(clip, frame)
+                    t1 = time.perf_counter()
+                    scene.set_target_vertices(vertices, render=False)
+                else:
+                    vertices = animator.clip_frame(clip, frame, proxy=True)
+                    t1 = time.perf_counter()
+                    scene.set_proxy_vertices(animator.proxy, vertices, render=False)
+                t2 = time.perf_counter()
+                window.viewport.render()
+                t3 = time.perf_counter()
+                evaluate.append(t1 - t0)
+                normals.append(t2 - t1)
+                render.append(t3 - t2)
+            out[kind] = (evaluate, normals, render)
+        scene.reset_target_vertices()
     finally:
         window.project.mark_saved()
         window.close()
@@ -172,20 +194,31 @@ def main(argv=None) -> int:
     opened = window_open(args.repeat)
     result = in_window(args.target)
     ms = lambda values: 1000 * statistics.median(values)  # noqa: E731
-    frame = [a + b + c for a, b, c in zip(result["evaluate"], result["normals"], result["render"])]
     rows = [
         ("window open (fresh process, median)", f"{statistics.median(opened):.2f} s", "< 3 s",
          ", ".join(f"{t:.2f}" for t in opened)),
         ("landmark click -> drawn (median)", f"{ms(result['clicks']):.0f} ms", "< 50 ms",
          f"p95 {1000 * sorted(result['clicks'])[int(0.95 * (len(result['clicks']) - 1))]:.0f} ms, "
-         f"{result['placed']}/44 placed"),
-        ("scrubbing, drawn frames per second", f"{result['scrub_drawn'] / result['scrub_seconds']:.1f} fps",
+         f"{result['placed']}/44 placed; {result['overlay_only']} renders redrew the landmark layer only"),
+        ("scrubbing (drag), drawn frames per second", f"{result['scrub_drawn'] / result['scrub_seconds']:.1f} fps",
          ">= 30 fps", f"{result['scrub_drawn']} of {result['scrub_requests']} requests drawn in "
-                      f"{result['scrub_seconds']:.2f} s"),
-        ("one frame: evaluate", f"{ms(result['evaluate']):.1f} ms", "", f"{result['shapes']} shapes and AUs"),
-        ("one frame: normals", f"{ms(result['normals']):.1f} ms", "", ""),
-        ("one frame: render", f"{ms(result['render']):.1f} ms", "", "software OpenGL under Xvfb"),
-        ("one frame: total", f"{ms(frame):.1f} ms", "", f"= {1000 / ms(frame):.1f} fps"),
+                      f"{result['scrub_seconds']:.2f} s; "
+                      + (f"proxy {result['proxy_vertices']:,} vertices / {result['proxy_triangles']:,} triangles"
+                         if result["proxy_vertices"] else "no proxy (full resolution)")),
+        ("scrubber released -> full frame drawn", f"{1000 * result['release_seconds']:.0f} ms", "", ""),
+    ]
+    for kind in ("proxy", "full"):
+        if result[kind] is None:
+            continue
+        evaluate, normals, render = result[kind]
+        frame = [a + b + c for a, b, c in zip(evaluate, normals, render)]
+        rows += [
+            (f"one {kind} frame: evaluate", f"{ms(evaluate):.1f} ms", "", f"{result['shapes']} shapes and AUs"),
+            (f"one {kind} frame: points + normals", f"{ms(normals):.1f} ms", "", ""),
+            (f"one {kind} frame: render", f"{ms(render):.1f} ms", "", "software OpenGL under Xvfb"),
+            (f"one {kind} frame: total", f"{ms(frame):.1f} ms", "", f"= {1000 / ms(frame):.1f} fps"),
+        ]
+    rows += [
         ("fit in the window (worker)", f"{result['fit_seconds']:.1f} s", "",
          f"{result['fit_steps']} iterations, {result['fit_drawn']} drawn"),
         ("fit + expression transfer", f"{result['fit_and_transfer_seconds']:.1f} s", "", ""),

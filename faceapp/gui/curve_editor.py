@@ -22,7 +22,7 @@ import numpy as np
 
 import faceapp.gui  # noqa: F401
 from PySide6.QtCore import QPointF, QRectF, Qt, Signal
-from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
+from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen, QPixmap, QPolygonF
 from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QHBoxLayout, QLabel, QListWidget,
                                QListWidgetItem, QPushButton, QSpinBox, QVBoxLayout, QWidget)
 
@@ -88,6 +88,8 @@ class CurveCanvas(QWidget):
         self.bump = 0
         self._drag = None  # handle name
         self._preview = None  # the curve being dragged, not yet committed
+        self._static = None  # QPixmap of the grid and curves, redrawn when _static_key changes
+        self._static_key = None
         self.setMinimumHeight(140)
         self.setMouseTracking(True)
         self.setObjectName("curve-canvas")
@@ -134,7 +136,41 @@ class CurveCanvas(QWidget):
 
     # ------------------------------------------------------------------ drawing
     def paintEvent(self, _event) -> None:  # noqa: N802
+        # the grid and the curves change only with the clip, the selection, a drag or the size: they
+        # are drawn once into a pixmap, so a timeline frame repaints the play head and the handles only
+        clip = self.clip
+        key = (id(clip), tuple(clip.curves.items()) if clip is not None else None, self.project.selected,
+               self._preview, self.width(), self.height(), self.devicePixelRatioF())
+        if key != self._static_key or self._static is None:
+            self._static = self._draw_static(clip)
+            self._static_key = key
         painter = QPainter(self)
+        painter.drawPixmap(0, 0, self._static)
+        if clip is None:
+            painter.end()
+            return
+        painter.setRenderHint(QPainter.RenderHint.Antialiasing)
+        # play head
+        playhead = self.window.timeline.time
+        painter.setPen(QPen(QColor("#ffffff"), 1, Qt.PenStyle.DashLine))
+        painter.drawLine(self.to_widget(playhead, 0), self.to_widget(playhead, 1))
+        # handles
+        for name, point in self.handle_positions().items():
+            painter.setPen(QPen(QColor("#ffffff"), 1.5))
+            painter.setBrush(QColor("#ffcc00") if name == self._drag else QColor("#2b3038"))
+            if name in ("acceleration", "deceleration"):
+                painter.drawRect(QRectF(point.x() - HANDLE_RADIUS, point.y() - HANDLE_RADIUS,
+                                        2 * HANDLE_RADIUS, 2 * HANDLE_RADIUS))
+            else:
+                painter.drawEllipse(point, HANDLE_RADIUS, HANDLE_RADIUS)
+        painter.end()
+
+    def _draw_static(self, clip) -> QPixmap:
+        """The background, grid, axis labels and every curve of ``clip`` at the widget's size."""
+        ratio = self.devicePixelRatioF()
+        pixmap = QPixmap(max(1, round(self.width() * ratio)), max(1, round(self.height() * ratio)))
+        pixmap.setDevicePixelRatio(ratio)
+        painter = QPainter(pixmap)
         painter.setRenderHint(QPainter.RenderHint.Antialiasing)
         painter.fillRect(self.rect(), QColor("#1f2329"))
         rect = self._plot_rect()
@@ -150,39 +186,27 @@ class CurveCanvas(QWidget):
         for t in np.arange(0.0, self.duration() + 1e-9, step):
             x = self.to_widget(t, 0).x()
             painter.drawText(QRectF(x - 20, rect.bottom() + 3, 40, 16), Qt.AlignmentFlag.AlignCenter, f"{t:g}s")
-        clip = self.clip
         if clip is None:
             painter.drawText(rect, Qt.AlignmentFlag.AlignCenter, "No clip")
-            return
-        times = np.linspace(0.0, self.duration(), max(int(rect.width()), 2))
+            painter.end()
+            return pixmap
+        duration = self.duration()
+        times = np.linspace(0.0, duration, max(int(rect.width()), 2))
+        xs = rect.left() + rect.width() * times / duration
         for i, (key, curve) in enumerate(clip.curves.items()):
             if key == self.project.selected and self._preview is not None:
                 curve = self._preview
             selected = key == self.project.selected
             colour = QColor(PALETTE[i % len(PALETTE)])
+            ys = rect.bottom() - rect.height() * np.asarray(curve.sample(times), dtype=np.float64)
             path = QPainterPath()
-            values = curve.sample(times)
-            path.moveTo(self.to_widget(times[0], values[0]))
-            for t, v in zip(times[1:], values[1:]):
-                path.lineTo(self.to_widget(t, v))
+            path.addPolygon(QPolygonF([QPointF(x, y) for x, y in zip(xs.tolist(), ys.tolist())]))
             painter.setPen(QPen(colour, 2.6 if selected else 1.3))
             painter.drawPath(path)
             label_at = self.to_widget(curve.peak, curve.maximum)
             painter.drawText(QPointF(label_at.x() + 4, max(label_at.y() - 4, 10)), key)
-        # play head
-        playhead = self.window.timeline.time
-        painter.setPen(QPen(QColor("#ffffff"), 1, Qt.PenStyle.DashLine))
-        painter.drawLine(self.to_widget(playhead, 0), self.to_widget(playhead, 1))
-        # handles
-        for name, point in self.handle_positions().items():
-            painter.setPen(QPen(QColor("#ffffff"), 1.5))
-            painter.setBrush(QColor("#ffcc00") if name == self._drag else QColor("#2b3038"))
-            if name in ("acceleration", "deceleration"):
-                painter.drawRect(QRectF(point.x() - HANDLE_RADIUS, point.y() - HANDLE_RADIUS,
-                                        2 * HANDLE_RADIUS, 2 * HANDLE_RADIUS))
-            else:
-                painter.drawEllipse(point, HANDLE_RADIUS, HANDLE_RADIUS)
         painter.end()
+        return pixmap
 
     # ------------------------------------------------------------------ mouse
     def _handle_at(self, point: QPointF) -> str | None:

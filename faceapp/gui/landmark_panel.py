@@ -131,7 +131,7 @@ class LandmarkPanel(QWidget):
         from faceapp.core.mesh import Mesh
         from faceapp.gui.viewport import BACKGROUND_BOTTOM, BACKGROUND_TOP, TEMPLATE_COLOR, add_mesh_actor, frame_camera
 
-        view = QtInteractor(self, off_screen=False)
+        view = QtInteractor(self, off_screen=False, auto_update=False)  # renders when changed
         view.setObjectName("landmark-template-view")
         view.setMinimumSize(200, 190)
         view.setMaximumHeight(240)

@@ -160,7 +160,10 @@ class MainWindow(QMainWindow):
 
         # off_screen=False explicitly: modules that render off-screen may have set the global
         # pyvista.OFF_SCREEN, which QtInteractor would otherwise follow (and have no interactor).
-        self.viewport = QtInteractor(self, off_screen=False)
+        # auto_update=False: pyvistaqt otherwise re-renders the whole scene 5 times a second whatever
+        # changed (measured: half the CPU while scrubbing under software OpenGL); every change here
+        # renders explicitly (scene methods, request_render) and the interactor renders camera moves.
+        self.viewport = QtInteractor(self, off_screen=False, auto_update=False)
         self.viewport.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
         # No anti-aliasing: with software OpenGL (Mesa llvmpipe, Xvfb) pyvista's default 4x MSAA
         # made every frame of a 100k-triangle target 4x slower (measured 0.94 s -> 0.21 s on a
@@ -464,8 +467,10 @@ class MainWindow(QMainWindow):
 
     def show_template_face(self) -> None:
         """Show the template face alone (the start screen, and View > Show template only)."""
-        for name in ("target", "template", "landmarks", "current-landmark", "hint"):
+        for name in ("target", "template", "hint"):
             self.viewport.remove_actor(name, render=False)
+        self.scene.drop_proxy()
+        self.scene.set_landmarks(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), None, render=False)
         for name in list(self.viewport.scalar_bars.keys()):
             self.viewport.remove_scalar_bar(name, render=False)
         self.scene.template_actor = None
@@ -614,10 +619,10 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, self.render_now)
 
     def render_now(self) -> None:
-        """Render now if a render was requested."""
+        """Render now if a render was requested (only the landmark layer when nothing else changed)."""
         if self._render_pending and not self.closed:
             self._render_pending = False
-            self.viewport.render()
+            self.scene.render()
 
     def _sync_interaction(self) -> None:
         """Clicks place landmarks only in the Landmarks step, on the shown target."""
@@ -724,7 +729,7 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------------ expressions
     def start_transfer(self) -> None:
         """Transfer every shape and AU onto the target in the background (after a fit or a load)."""
-        from faceapp.gui.expression_panel import transfer_job
+        from faceapp.gui.timeline import playback_job
 
         results, target = self.project.results, self.target
         if results is None or target is None or self.template is None:
@@ -733,13 +738,14 @@ class MainWindow(QMainWindow):
         self.set_busy("transfer", "Transferring the expressions")
         self.statusBar().showMessage("Transferring the expressions to the target...")
 
-        def done(transfer):
+        def done(outcome):
             if self.closed or self.target is not target or self.project.results is not results:
                 return
             from faceapp.gui.timeline import Animator
 
+            transfer, proxy = outcome
             self.transfer = transfer
-            self.animator = Animator(target.mesh.vertices, transfer.names, transfer.target_deltas)
+            self.animator = Animator(target.mesh.vertices, transfer.names, transfer.target_deltas, proxy)
             self.project.set_expressions(transfer.names, transfer.target_deltas)
             self.statusBar().showMessage(f"{len(transfer.names)} shapes and AUs transferred to the target", 6000)
             self.expression_panel.refresh()
@@ -759,7 +765,7 @@ class MainWindow(QMainWindow):
                 self.update_steps()
                 self.expression_panel.refresh()
 
-        self._transfer_worker = start_worker(transfer_job, target.mesh, results.conformed, self.template,
+        self._transfer_worker = start_worker(playback_job, target.mesh, results.conformed, self.template,
                                              results.face_size, on_return=done, on_error=failed, on_finish=finished)
 
     def show_preview(self) -> None:
@@ -769,8 +775,9 @@ class MainWindow(QMainWindow):
         self.display = "preview"
         self.scene.set_target_vertices(self.animator.preview_frame(self.project.preview))
 
-    def show_clip_frame(self) -> None:
-        """The target at the timeline's frame of the current clip."""
+    def show_clip_frame(self, proxy: bool = False) -> None:
+        """The target at the timeline's frame of the current clip; with ``proxy`` (the timeline
+        moving fast: scrubber dragged, playback) the animator's playback proxy when there is one."""
         if self.animator is None or not self.showing_target:
             self.curve_canvas.update()
             return
@@ -778,7 +785,10 @@ class MainWindow(QMainWindow):
         if clip is None:
             return
         self.display = "clip"
-        self.scene.set_target_vertices(self.animator.clip_frame(clip, self.timeline.frame))
+        animator, frame = self.animator, self.timeline.frame
+        if not (proxy and self.scene.proxy_drawable(animator.proxy)
+                and self.scene.set_proxy_vertices(animator.proxy, animator.clip_frame(clip, frame, proxy=True))):
+            self.scene.set_target_vertices(animator.clip_frame(clip, frame))
         self.curve_canvas.update()
 
     def toggle_play(self) -> None:

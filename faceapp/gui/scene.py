@@ -31,6 +31,39 @@ MAP_CMAP = "viridis"
 DEVIATION_CMAP = "magma"
 
 
+def incidence_matrix(triangles: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
+    """(n_vertices, f) float32 CSR: 1 where a vertex is a corner of a triangle (built once per mesh)."""
+    triangles = np.asarray(triangles, dtype=np.int64)
+    return sparse.csr_matrix(
+        (np.ones(triangles.size, np.float32), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
+        shape=(n_vertices, len(triangles)))
+
+
+def display_normals(vertices, triangles: np.ndarray, incidence) -> np.ndarray:
+    """(N, 3) float32 unit area-weighted vertex normals for display.
+
+    vertices  : (N, 3) float
+    triangles : (f, 3) int
+    incidence : :func:`incidence_matrix` of ``triangles``
+
+    In float32 (half the memory traffic of :func:`faceapp.core.transfer.vertex_normals_batch`,
+    which this matches to float32 precision): triangle cross products, summed per vertex by the
+    incidence matrix.
+    """
+    v = np.asarray(vertices, dtype=np.float32)
+    f = triangles
+    a = v[f[:, 0]]
+    e1 = v[f[:, 1]] - a
+    e2 = v[f[:, 2]] - a
+    cross = np.empty_like(e1)
+    cross[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    cross[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    cross[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    normals = incidence @ cross
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
+    return (normals / np.where(length > 0, length, 1.0)).astype(np.float32, copy=False)
+
+
 def _similarity_matrix(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """(scale, rotation (3, 3), translation (3,)) of the least-squares similarity source -> target."""
     from faceapp.core.rigid import similarity_from_points
@@ -58,13 +91,24 @@ class Scene:
         self._map = None  # (where, values, clim, title, cmap)
         self.landmark_actor = None
         self.current_actor = None
+        from faceapp.gui.overlay import OverlayLayer
+
+        self.overlay = OverlayLayer(plotter)  # the landmark markers' layer
         self.axes = None  # (up, forward) unit vectors of the target, once known
         self.beside_conformed = False  # beside: the conformed template (True) or the source (False)
+        # the playback proxy (faceapp.session.timeline.PlaybackProxy) drawn instead of the target
+        # while the timeline moves fast: its actor, data and normals' incidence, built on first use
+        self._proxy = None
+        self.proxy_actor = None
+        self.proxy_polydata: pv.PolyData | None = None
+        self._proxy_incidence = None
+        self._template_hidden = None  # the template actor hidden while the proxy is drawn
 
     # ------------------------------------------------------------------ target
     def set_target(self, mesh: Mesh | None) -> None:
         """Show ``mesh`` as the target (None: no target); clears landmarks, map and template overlay."""
         self.plotter.remove_actor("target", render=False)
+        self.drop_proxy()
         self.target, self.target_actor, self.target_polydata = mesh, None, None
         self._triangles = None
         self._template_vertices = None
@@ -78,15 +122,14 @@ class Scene:
             if not mesh.is_points:
                 triangles = np.asarray(mesh.triangles, dtype=np.int64)
                 self._triangles = triangles
-                self._incidence = sparse.csr_matrix(
-                    (np.ones(triangles.size, np.float32), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
-                    shape=(mesh.n_vertices, len(triangles)))
+                self._incidence = incidence_matrix(triangles, mesh.n_vertices)
                 self.target_polydata.point_data["Normals"] = self._normals(mesh.vertices)
                 self.target_polydata.point_data.active_normals_name = "Normals"
             self.add_target_actor()
         self.update_template(render=False)
 
     def add_target_actor(self) -> None:
+        self.drop_proxy()  # its style follows the target's (colours, map)
         mesh, polydata = self.target, self.target_polydata
         style = dict(name="target", reset_camera=False, render=False, show_scalar_bar=False)
         where_map = self._map is not None and self._map[0] == "target"
@@ -109,29 +152,14 @@ class Scene:
             self.target_actor.prop.interpolation = "gouraud"
 
     def _normals(self, vertices) -> np.ndarray:
-        """(N, 3) float32 unit area-weighted vertex normals of the target at ``vertices``.
-
-        For display only, so in float32 (half the memory traffic of
-        :func:`faceapp.core.transfer.vertex_normals_batch`, which this matches to float32
-        precision): triangle cross products, summed per vertex by the incidence matrix.
-        """
-        v = np.asarray(vertices, dtype=np.float32)
-        f = self._triangles
-        a = v[f[:, 0]]
-        e1 = v[f[:, 1]] - a
-        e2 = v[f[:, 2]] - a
-        cross = np.empty_like(e1)
-        cross[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
-        cross[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
-        cross[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        normals = self._incidence @ cross
-        length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
-        return (normals / np.where(length > 0, length, 1.0)).astype(np.float32, copy=False)
+        """(N, 3) float32 display normals of the target at ``vertices`` (:func:`display_normals`)."""
+        return display_normals(vertices, self._triangles, self._incidence)
 
     def set_target_vertices(self, vertices, render: bool = True) -> None:
         """Move the target's vertices (an expression frame); (N, 3) float in the target's order."""
         if self.target_polydata is None:
             return
+        self._show_full_target()
         self.target_polydata.points[:] = vertices
         self.target_polydata.points.Modified()
         if self._incidence is not None:
@@ -145,6 +173,89 @@ class Scene:
     def reset_target_vertices(self, render: bool = True) -> None:
         if self.target is not None:
             self.set_target_vertices(self.target.vertices, render)
+
+    # ------------------------------------------------------------------ playback proxy
+    def proxy_drawable(self, proxy) -> bool:
+        """Whether ``proxy`` can stand in for the target now (a target without a colour map on it)."""
+        return proxy is not None and self.target is not None and self.target_actor is not None \
+            and not (self._map is not None and self._map[0] == "target") \
+            and proxy.n_vertices and int(proxy.vertex_index[-1]) < self.target.n_vertices
+
+    @property
+    def proxy_shown(self) -> bool:
+        return self.proxy_actor is not None and bool(self.proxy_actor.GetVisibility())
+
+    def set_proxy_vertices(self, proxy, vertices, render: bool = True) -> bool:
+        """Draw the playback ``proxy`` at (m, 3) ``vertices`` in place of the target (hidden until
+        the next :meth:`set_target_vertices`); False (nothing drawn) when it cannot stand in."""
+        if not self.proxy_drawable(proxy):
+            return False
+        if proxy is not self._proxy or self.proxy_actor is None:
+            self._build_proxy(proxy)
+        data = self.proxy_polydata
+        data.points[:] = vertices
+        data.points.Modified()
+        if self._proxy_incidence is not None:
+            normals = data.point_data["Normals"]
+            normals[:] = display_normals(vertices, proxy.triangles, self._proxy_incidence)
+            normals.Modified()
+        data.Modified()
+        if not self.proxy_actor.GetVisibility():
+            self.proxy_actor.prop.style = self.target_actor.prop.style  # wireframe follows the view
+            self.proxy_actor.SetVisibility(True)
+            self.target_actor.SetVisibility(False)
+            # the template (static, beside or overlaid) waits for the full frame: its translucent
+            # wireframe alone measured 45 ms a frame under software OpenGL, more than the proxy
+            self._template_hidden = self.template_actor if self.template_actor is not None \
+                and self.template_actor.GetVisibility() else None
+            if self._template_hidden is not None:
+                self._template_hidden.SetVisibility(False)
+        if render:
+            self.plotter.render()
+        return True
+
+    def _build_proxy(self, proxy) -> None:
+        self.drop_proxy()
+        mesh, full = self.target, self.target_polydata
+        points = proxy.restrict(np.asarray(full.points))
+        if mesh.is_points:
+            data = pv.PolyData(points.copy())
+        else:
+            data = pv.PolyData.from_regular_faces(points.copy(), proxy.triangles)
+        style = dict(name="target-proxy", reset_camera=False, render=False, show_scalar_bar=False, pickable=False)
+        if "colors" in full.point_data:
+            data.point_data["colors"] = proxy.restrict(np.asarray(full.point_data["colors"]))
+            style.update(scalars="colors", rgb=True)
+        else:
+            style.update(color=SKIN_COLOR)
+        if mesh.is_points:
+            actor = self.plotter.add_mesh(data, style="points", point_size=4.0, render_points_as_spheres=True, **style)
+        else:
+            self._proxy_incidence = incidence_matrix(proxy.triangles, proxy.n_vertices)
+            data.point_data["Normals"] = display_normals(points, proxy.triangles, self._proxy_incidence)
+            data.point_data.active_normals_name = "Normals"
+            actor = self.plotter.add_mesh(data, smooth_shading=False, specular=0.25, specular_power=20, **style)
+            actor.prop.interpolation = "gouraud"
+        actor.SetVisibility(False)
+        self._proxy, self.proxy_actor, self.proxy_polydata = proxy, actor, data
+
+    def _show_full_target(self) -> None:
+        if self.proxy_actor is not None and self.proxy_actor.GetVisibility():
+            self.proxy_actor.SetVisibility(False)
+            if self.target_actor is not None:
+                self.target_actor.SetVisibility(True)
+        if self._template_hidden is not None:
+            self._template_hidden.SetVisibility(True)
+            self._template_hidden = None
+
+    def drop_proxy(self) -> None:
+        """Remove the proxy's actor (rebuilt on the next proxy frame)."""
+        if self.proxy_actor is not None:
+            self.plotter.remove_actor("target-proxy", render=False)
+        if self._template_hidden is not None:
+            self._template_hidden.SetVisibility(True)
+            self._template_hidden = None
+        self._proxy = self.proxy_actor = self.proxy_polydata = self._proxy_incidence = None
 
     # ------------------------------------------------------------------ template
     def set_template_mode(self, mode: str, render: bool = True) -> None:
@@ -223,7 +334,8 @@ class Scene:
         if self.template_mode == "overlay":
             data.points[:] = self._template_vertices if self._template_vertices is not None and \
                 len(self._template_vertices) == level.n_vertices else placed
-            style.update(color=TEMPLATE_COLOR, style="wireframe", line_width=1.0, opacity=0.85)
+            # opaque: a translucent wireframe measured 1.6x the cost (40 vs 25 ms a frame, llvmpipe)
+            style.update(color=TEMPLATE_COLOR, style="wireframe", line_width=1.0)
         else:
             width = (np.asarray(self.target.bounds[1]) - np.asarray(self.target.bounds[0]))
             right = rotation[:, 0]
@@ -249,25 +361,26 @@ class Scene:
 
     # ------------------------------------------------------------------ landmarks
     def set_landmarks(self, points, colors, current=None, render: bool = True) -> None:
-        """Draw landmarks: (m, 3) positions with (m, 3) uint8 colours, and the current one bigger."""
+        """Draw landmarks: (m, 3) positions with (m, 3) uint8 colours, and the current one bigger.
+
+        They are drawn in the :class:`faceapp.gui.overlay.OverlayLayer`, so a landmark change
+        alone redraws the markers over a copy of the scene instead of the whole scene."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        self.plotter.remove_actor("landmarks", render=False)
-        self.plotter.remove_actor("current-landmark", render=False)
+        overlay = self.overlay
+        overlay.remove(self.landmark_actor)
+        overlay.remove(self.current_actor)
         self.landmark_actor = self.current_actor = None
         if len(points):
-            data = pv.PolyData(points)
-            data.point_data["rgb"] = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-            self.landmark_actor = self.plotter.add_mesh(
-                data, scalars="rgb", rgb=True, style="points", point_size=LANDMARK_POINT_SIZE,
-                render_points_as_spheres=True, name="landmarks", reset_camera=False, render=False,
-                show_scalar_bar=False, pickable=False)
+            self.landmark_actor = overlay.add_points(points, colors=colors, point_size=LANDMARK_POINT_SIZE)
         if current is not None:
-            self.current_actor = self.plotter.add_mesh(
-                pv.PolyData(np.asarray(current, dtype=np.float64).reshape(1, 3)), color=LANDMARK_COLORS["current"],
-                style="points", point_size=CURRENT_POINT_SIZE, render_points_as_spheres=True, name="current-landmark",
-                reset_camera=False, render=False, pickable=False)
+            self.current_actor = overlay.add_points(current, color=LANDMARK_COLORS["current"],
+                                                    point_size=CURRENT_POINT_SIZE)
         if render:
-            self.plotter.render()
+            self.render()
+
+    def render(self) -> None:
+        """Render the viewport (only the overlay when nothing under it changed)."""
+        self.overlay.render()
 
     # ------------------------------------------------------------------ colour maps
     def show_map(self, where: str | None, values=None, clim=None, title: str = "", cmap: str = MAP_CMAP,

@@ -5,7 +5,10 @@ and writes user input back. Drawing a frame is :class:`Animator` (the indirect e
 :class:`faceapp.core.animation.BlendshapeEvaluator` with the clip's weights from
 :func:`faceapp.pipeline.export.clip_shape_weights`, the same the exports use), throttled by
 :class:`Throttle` so dragging the scrubber over a 50k-vertex target draws the newest frame at
-most once per interval instead of queueing one render per slider step.
+most once per interval instead of queueing one render per slider step. While the scrubber is
+held or the clip plays, frames draw the target's playback proxy
+(:func:`faceapp.session.timeline.playback_proxy`: the same shapes on a subset of its vertices);
+releasing the scrubber or pausing draws the frame at full resolution.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ class Animator:
     deltas          : (k, N, 3) float32 their target deltas
     """
 
-    def __init__(self, target_vertices, names, deltas):
+    def __init__(self, target_vertices, names, deltas, proxy=None):
         from faceapp.core.animation import BlendshapeEvaluator
 
         self.names = tuple(names)
@@ -65,6 +68,13 @@ class Animator:
         self.evaluator = BlendshapeEvaluator(target_vertices, deltas)
         self.buffer = np.empty_like(self.evaluator.neutral)
         self._clips: dict[str, tuple[object, np.ndarray]] = {}
+        #: the :class:`faceapp.session.timeline.PlaybackProxy` drawn while scrubbing/playing (or None)
+        self.proxy = proxy
+        self.proxy_evaluator = self.proxy_buffer = None
+        if proxy is not None:
+            self.proxy_evaluator = BlendshapeEvaluator(proxy.restrict(np.asarray(target_vertices)),
+                                                       proxy.restrict(np.asarray(deltas)))
+            self.proxy_buffer = np.empty_like(self.proxy_evaluator.neutral)
 
     def weights_of(self, preview: dict) -> np.ndarray:
         """(k,) float32 shape weights of {shape or AU key: weight}."""
@@ -89,11 +99,24 @@ class Animator:
         self._clips[clip.name] = (clip, weights)
         return weights
 
-    def clip_frame(self, clip, frame: int) -> np.ndarray:
-        """(N, 3) float32 (a shared buffer): frame ``frame`` of ``clip`` on the target."""
+    def clip_frame(self, clip, frame: int, proxy: bool = False) -> np.ndarray:
+        """(N, 3) float32 (a shared buffer): frame ``frame`` of ``clip`` on the target; with
+        ``proxy`` (and a proxy present) (m, 3) float32 on the proxy's vertices only."""
         weights = self.clip_weights(clip)
         frame = int(min(max(frame, 0), len(weights) - 1))
+        if proxy and self.proxy_evaluator is not None:
+            return self.proxy_evaluator.frame(weights[frame], out=self.proxy_buffer)
         return self.evaluator.frame(weights[frame], out=self.buffer)
+
+
+def playback_job(mesh, conformed, template, face_size: float):
+    """Worker job after a fit: (TargetTransfer of every shape and AU, PlaybackProxy of ``mesh`` or None)."""
+    from faceapp.gui.expression_panel import transfer_job
+    from faceapp.session.timeline import playback_proxy
+
+    transfer = transfer_job(mesh, conformed, template, face_size)
+    proxy = playback_proxy(mesh.vertices, None if mesh.is_points else mesh.triangles)
+    return transfer, proxy
 
 
 class TimelineBar(QWidget):
@@ -125,6 +148,7 @@ class TimelineBar(QWidget):
         self.scrubber.setObjectName("timeline-scrubber")
         self.scrubber.setRange(0, self.timeline.frames - 1)
         self.scrubber.valueChanged.connect(self._on_scrub)
+        self.scrubber.sliderReleased.connect(self._on_released)
         layout.addWidget(self.scrubber, 1)
         self.frame_label = QLabel()
         self.frame_label.setMinimumWidth(150)
@@ -202,6 +226,7 @@ class TimelineBar(QWidget):
             self._play_timer.start()
         else:
             self._play_timer.stop()
+            self.throttle.request()  # the paused frame at full resolution
 
     def _show_frame(self) -> None:
         t = self.timeline
@@ -221,9 +246,18 @@ class TimelineBar(QWidget):
         elapsed = self._clock.restart() / 1000.0
         self.timeline.advance(elapsed)
 
+    @property
+    def moving(self) -> bool:
+        """Whether the play head moves fast (scrubber held or playing): frames draw the proxy."""
+        return self.scrubber.isSliderDown() or self.timeline.playing
+
+    def _on_released(self) -> None:
+        if self.window.display == "clip":
+            self.throttle.request()  # the frame under the released scrubber at full resolution
+
     def _draw(self) -> None:
         if self.window.display == "clip":
-            self.window.show_clip_frame()
+            self.window.show_clip_frame(proxy=self.moving)
 
     def stop(self) -> None:
         self._play_timer.stop()
