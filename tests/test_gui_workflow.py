@@ -446,6 +446,21 @@ def test_timeline_scrub_play_and_curve_editing(fitted, qtbot, shots):
     assert np.abs(expected - neutral).max() > 0
     shot(win, "animate", shots)
 
+    # holding the scrubber (a mouse drag) draws the playback proxy: the same frame on a vertex
+    # subset; the release draws the full frame
+    proxy = win.animator.proxy
+    assert proxy is not None and proxy.n_vertices < 0.6 * win.target.mesh.n_vertices
+    full = win.animator.clip_frame(clip, 15).copy()
+    scrubber.setSliderDown(True)
+    scrubber.setValue(15)
+    QTest.qWait(60)
+    assert win.scene.proxy_shown and not win.scene.target_actor.GetVisibility()
+    np.testing.assert_allclose(np.asarray(win.scene.proxy_polydata.points), full[proxy.vertex_index], atol=1e-5)
+    scrubber.setSliderDown(False)
+    QTest.qWait(60)
+    assert not win.scene.proxy_shown and win.scene.target_actor.GetVisibility()
+    np.testing.assert_allclose(np.asarray(win.target_polydata.points), full, atol=1e-5)
+
     # play / pause with Space, arrows step frames
     with qtbot.waitActive(win):
         win.activateWindow()
@@ -453,8 +468,11 @@ def test_timeline_scrub_play_and_curve_editing(fitted, qtbot, shots):
     assert win.timeline.playing
     start = win.timeline.frame
     wait_until(lambda: win.timeline.frame != start, timeout=5)
+    wait_until(lambda: win.scene.proxy_shown, timeout=5)  # playing draws the proxy
     qtbot.keyClick(win.viewport, Qt.Key.Key_Space)
     assert not win.timeline.playing
+    QTest.qWait(60)
+    assert not win.scene.proxy_shown  # paused: the full frame
     frame = win.timeline.frame
     qtbot.keyClick(win.viewport, Qt.Key.Key_Right)
     assert win.timeline.frame == (frame + 1) % clip.frames

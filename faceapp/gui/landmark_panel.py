@@ -66,9 +66,12 @@ class LandmarkPanel(QWidget):
         self.summary.setObjectName("landmark-summary")
         self.summary.setWordWrap(True)
         layout.addWidget(self.summary)
-        self.template_view = self._build_template_view()
-        if self.template_view is not None:
-            layout.addWidget(self.template_view, 0)
+        # the template view (a second OpenGL viewport) is built the first time the panel is shown:
+        # it costs about 0.4 s, which the window's start need not pay
+        self.template_view = None
+        self._view_slot = QVBoxLayout()
+        self._view_slot.setContentsMargins(0, 0, 0, 0)
+        layout.addLayout(self._view_slot, 0)
         self.hint = QLabel()
         self.hint.setWordWrap(True)
         self.hint.setMinimumHeight(48)
@@ -146,6 +149,18 @@ class LandmarkPanel(QWidget):
         frame_camera(view, np.array([level.neutral.min(axis=0), level.neutral.max(axis=0)]))
         view.camera.zoom(1.25)
         return view
+
+    def showEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        super().showEvent(event)
+        self.ensure_template_view()
+
+    def ensure_template_view(self):
+        """The template view, built on first use (None without a template)."""
+        if self.template_view is None and self.template is not None:
+            self.template_view = self._build_template_view()
+            self._view_slot.addWidget(self.template_view)
+            self._show_current_on_template(self.editor.current)
+        return self.template_view
 
     def _show_current_on_template(self, name: str | None) -> None:
         view = self.template_view

@@ -14,7 +14,6 @@ by the same similarity and moved sideways by the face's width). Only the GUI thr
 from __future__ import annotations
 
 import numpy as np
-from scipy import sparse
 
 import faceapp.gui  # noqa: F401
 import pyvista as pv
@@ -31,8 +30,10 @@ MAP_CMAP = "viridis"
 DEVIATION_CMAP = "magma"
 
 
-def incidence_matrix(triangles: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
-    """(n_vertices, f) float32 CSR: 1 where a vertex is a corner of a triangle (built once per mesh)."""
+def incidence_matrix(triangles: np.ndarray, n_vertices: int):
+    """(n_vertices, f) float32 scipy CSR: 1 where a vertex is a corner of a triangle (built once per mesh)."""
+    from scipy import sparse
+
     triangles = np.asarray(triangles, dtype=np.int64)
     return sparse.csr_matrix(
         (np.ones(triangles.size, np.float32), (triangles.ravel(), np.repeat(np.arange(len(triangles)), 3))),
@@ -234,7 +235,8 @@ class Scene:
             self._proxy_incidence = incidence_matrix(proxy.triangles, proxy.n_vertices)
             data.point_data["Normals"] = display_normals(points, proxy.triangles, self._proxy_incidence)
             data.point_data.active_normals_name = "Normals"
-            actor = self.plotter.add_mesh(data, smooth_shading=False, specular=0.25, specular_power=20, **style)
+            # no specular highlight while moving: ~20% of a proxy frame's shading under llvmpipe
+            actor = self.plotter.add_mesh(data, smooth_shading=False, specular=0.0, **style)
             actor.prop.interpolation = "gouraud"
         actor.SetVisibility(False)
         self._proxy, self.proxy_actor, self.proxy_polydata = proxy, actor, data
