@@ -154,8 +154,6 @@ def in_window(target: str) -> dict:
         wait_until(lambda: not scene.proxy_shown and not throttle._timer.isActive(), 30)
         out["release_seconds"] = time.perf_counter() - released
         # one drawn frame, split (full resolution and proxy)
-        from faceapp.gui.scene import display_normals
-
         for kind in ("full", "proxy"):
             evaluate, normals, render = [], [], []
             if kind == "proxy" and animator.proxy is None:

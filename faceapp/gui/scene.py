@@ -3,8 +3,11 @@
 :class:`Scene` owns the viewport's actors so the panels never add or remove VTK actors
 themselves: they call ``set_target``, ``set_template_vertices``, ``set_landmarks``,
 ``show_map`` ... and the scene renders once per change. Moving vertices (registration frames,
-expression previews, the timeline) writes into the existing point arrays; VTK's smooth-shading
-filter recomputes the normals on the next render.
+expression previews, the timeline) writes into the existing point arrays and the display
+normals (:func:`display_normals`, one sparse product). While the timeline moves fast, the
+target's playback proxy stands in for it (:meth:`Scene.set_proxy_vertices`); the landmarks are
+drawn in an :class:`faceapp.gui.overlay.OverlayLayer`, so changing them alone does not redraw
+the scene under them.
 
 The template is shown in the target's frame: overlaid on it (the conformed template once a fit
 exists, else the template placed by the landmarks) or beside it (the source template, placed
