@@ -11,7 +11,8 @@ the target by minimising, for the vertex positions ``x`` (n, 3),
   compatibility, not on the target's boundary, optional curvature agreement), else 0.
 - ``E_s`` smoothness, one of
   ``"bending"`` (default): ``|L (x - x_rest)|^2``, ``L`` the uniform graph Laplacian of the
-  template and ``x_rest`` the affinely placed template: it resists bending of the displacement
+  template and ``x_rest`` the affinely placed template warped onto the landmarks (option
+  ``rest_placement``): it resists bending of the displacement
   but not the local scale changes of a real identity change;
   ``"membrane"``: ``|G (x - x_rest)|^2``, ``G`` the edge-difference operator;
   ``"edge_length"`` (the paper's): ``sum_edges (|x_i - x_j| - |x^o_i - x^o_j|)^2``, linearised as
@@ -46,6 +47,7 @@ from faceapp.core.types import FloatArray, as_finite_points
 SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length", "none")
 TRIANGLE_PAIRS = ("edge", "vertex")
 STAGES = ("rigid", "affine", "coarse", "dense")
+REST_PLACEMENTS = ("affine", "similarity", "warp", "similarity_warp")
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,46 @@ class RegistrationOptions:
                          fold-free projection (:func:`faceapp.core.folds.untangle`; moves only the
                          vertices around them). Measured on the shared targets: 2-38 folds -> 0
                          with the mean fit error unchanged to 0.003% of face size, in 0.1-0.2 s
+    rest_placement     : the rest shape ``x_rest`` that the smoothness holds the displacement to:
+                         "affine" (the affinely placed template), "similarity" (the similarly
+                         placed one; the affine start is unused), "warp" (default: the affine
+                         placement deformed by :func:`landmark_warp` onto the landmarks, also the
+                         start of the fit), "similarity_warp" (the same from the similarity).
+                         Measured (benchmarks/registration.py, mean correspondence p95 of the 14
+                         ground-truth cases, % of face size; meshes / clouds / stretched):
+                         affine 2.73 / 3.04 / 3.72, warp 2.51 / 2.69 / 3.32 (better on 11 of 14;
+                         face C 0.1-0.25 worse); on 8 of them "similarity" 2.17 / 0.97 / 3.89 and
+                         "similarity_warp" 2.00 / 1.02 / 3.12 vs affine 2.86 / 1.86 / 2.55 (real
+                         people better, stretched faces worse: for real people only)
+    landmark_warp      : weight of the landmarks against the smoothness (stiffness 1) in
+                         :func:`landmark_warp` (0: no warp). 100 (default) nearly interpolates
+                         them; measured 1 / 3 / 10 / 100 -> mean p95 2.60 / 2.56 / 2.53 / 2.51
+                         (meshes), 1000 the same as 100. As a start alone (rest "affine") it
+                         changes nothing (the stiff first steps undo it)
+    deformation_smoothness : weight (times the step's stiffness) of Sumner-Popovic's smoothness:
+                         deformation gradients of adjacent triangles (``deformation_pairs``: sharing
+                         an "edge" or a "vertex") kept alike. Measured worse on every ground-truth
+                         group with bending (0.03-10) and instead of it (0.1-30, ``smoothness=
+                         "none"``); with the warp and no bending at 0.1: stretched faces 2.22 ->
+                         1.80, normal faces 2.57 -> 2.60, clouds 1.76 -> 2.07 and face C 2.1 ->
+                         3.3 (8 cases): off by default
+    deformation_identity : weight of Sumner-Popovic's identity term (every triangle's deformation
+                         gradient kept near I: resists local scale change). 0.01-0.1: clouds
+                         better (1.86 -> 1.64), stretched faces worse (2.55 -> 3.45): off
+    deformation_pairs  : "edge" (default) or "vertex" (more pairs: measured worse and slower)
+    boundary_rows      : the bending rows of the rim: "one_sided" (default; the uniform Laplacian's,
+                         holding the displacement constant toward the rim) or "curve" (second
+                         difference along the rim only). "curve" measured mixed: stretched faces
+                         2.22 -> 2.04 and face D 3.7 -> 2.7, but faces A and C and clouds 0.5-1.0
+                         worse (with the warp, 8 cases): off
+    boundary_rows_openings : also replace the rows of the mouth and eye openings (with "curve";
+                         measured like "curve" alone)
+    landmark_release   : on the dense level from its second step, landmarks whose triangle is
+                         matched at all three corners weigh this much (1: unchanged). 0.2-0.5
+                         measured no change (the dense schedule's data dominates there)
+    confidence_floor   : :func:`landmark_confidence_weights`' floor, for landmarks given with a
+                         confidence (proposed ones; placed ones weigh 1); not measured here (the
+                         ground-truth landmarks carry no confidence)
     workers            : threads for closest-point queries (-1: all cores)
     """
 
@@ -139,12 +181,12 @@ class RegistrationOptions:
     deformation_smoothness: float = 0.0
     deformation_identity: float = 0.0
     deformation_pairs: str = "edge"
-    rest_placement: str = "affine"
+    rest_placement: str = "warp"
     boundary_rows: str = "one_sided"
     landmark_release: float = 1.0
     confidence_floor: float = 0.1
     boundary_rows_openings: bool = False
-    landmark_warp: float = 0.0
+    landmark_warp: float = 100.0
     workers: int = 1
 
     def __post_init__(self):
@@ -152,8 +194,8 @@ class RegistrationOptions:
             raise ValueError(f"smoothness must be one of {SMOOTHNESS_TERMS}, got {self.smoothness!r}")
         if self.deformation_pairs not in TRIANGLE_PAIRS:
             raise ValueError(f"deformation_pairs must be one of {TRIANGLE_PAIRS}, got {self.deformation_pairs!r}")
-        if self.rest_placement not in ("affine", "similarity", "warp"):
-            raise ValueError(f"rest_placement must be 'affine' or 'similarity', got {self.rest_placement!r}")
+        if self.rest_placement not in REST_PLACEMENTS:
+            raise ValueError(f"rest_placement must be one of {REST_PLACEMENTS}, got {self.rest_placement!r}")
         if self.deformation_smoothness < 0 or self.deformation_identity < 0:
             raise ValueError("deformation_smoothness and deformation_identity must be non-negative")
         for name in ("coarse_schedule", "dense_schedule"):
@@ -170,6 +212,8 @@ class RegistrationOptions:
             raise ValueError("max_distance, rigid_max_distance and convergence must be positive")
         if not 0 <= self.confidence_floor <= 1:
             raise ValueError("confidence_floor must be in [0, 1]")
+        if self.landmark_warp < 0:
+            raise ValueError("landmark_warp must be non-negative")
         if not 0 <= self.landmark_release <= 1:
             raise ValueError("landmark_release must be in [0, 1]")
         if self.boundary_rows not in ("one_sided", "curve"):
@@ -671,13 +715,14 @@ def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[Surface
 def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weight: float) -> FloatArray:
     """(n, 3) float: the level deformed by its landmarks and smoothness alone (no surface data).
 
-    Minimises ``E_s + landmark_weight * E_m`` (stiffness 1): the smoothness term extends the
-    landmarks' displacement over the template (to the rim, where no landmark is).
+    Minimises ``E_s + landmark_weight * E_m`` (stiffness 1; a term that depends on the current
+    shape, like the edge lengths', linearised at the rest shape): the smoothness term extends
+    the landmarks' displacement over the template (to the rim, where no landmark is).
     """
     import scipy.sparse as sp
 
     matrix = (fit.smooth + landmark_weight * fit.landmarks_gram + sp.identity(fit.size) * 1e-9).tocsr()
-    rhs = fit.smooth_rest + landmark_weight * (fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks))
+    rhs = fit.smooth_rhs(fit.rest) + 1e-9 * fit.rest_z + landmark_weight * (fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks))
     return _Factor(matrix).solve(rhs)[:fit.n]
 
 
@@ -886,13 +931,14 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     target_curvature = None
     if options.curvature_filter and not index.is_points:
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
-    placement = similarity if options.rest_placement == "similarity" else affine
+    placement = similarity if options.rest_placement in ("similarity", "similarity_warp") else affine
+    warped_rest = options.rest_placement in ("warp", "similarity_warp")
     coarse_rest = placement.apply(coarse_neutral)
     coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
     x_start = coarse_rest.copy()
-    if options.landmark_warp > 0:
+    if options.landmark_warp > 0 and coarse_fit.parts:          # (no smoothness term: nothing to extend them)
         x_start = landmark_warp(coarse_fit, landmarks, options.landmark_warp)
-    if options.rest_placement == "warp":
+    if warped_rest:
         coarse_rest = x_start.copy()
         coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
     x_coarse, iterations["coarse"], residual = yield from _fit_level_without_folds(
@@ -903,7 +949,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     # dense
     clock.start("dense")
     dense_rest = placement.apply(np.asarray(dense.neutral, dtype=np.float64))
-    if options.rest_placement == "warp":
+    if warped_rest:
         dense_rest = dense_rest + template.upsample @ (coarse_rest - placement.apply(coarse_neutral))
     x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
     if options.dense and options.dense_schedule:
