@@ -106,3 +106,18 @@ def test_new_options_are_validated():
     with pytest.raises(ValueError, match="landmark_release"):
         RegistrationOptions(landmark_release=2.0)
 
+
+
+def test_the_warp_uses_only_landmarks_of_full_weight(case, template):
+    """Proposed landmarks (weight < 1, still to be checked) do not shape the rest; placed ones do."""
+    index = SurfaceIndex.from_mesh(case.mesh)
+    options = RegistrationOptions(dense=False)
+    unwarped = RegistrationOptions(dense=False, landmark_warp=0.0)
+    half = np.full(len(case.landmarks), 0.5)
+    np.testing.assert_array_equal(register(index, case.landmarks, template, options, landmark_weights=half).coarse,
+                                  register(index, case.landmarks, template, unwarped, landmark_weights=half).coarse)
+    full = np.ones(len(case.landmarks))
+    warped = register(index, case.landmarks, template, options, landmark_weights=full).coarse
+    assert np.abs(warped - register(index, case.landmarks, template, unwarped, landmark_weights=full).coarse).max() \
+        > 1e-3 * case.face_size
+    np.testing.assert_array_equal(warped, register(index, case.landmarks, template, options).coarse)

@@ -123,11 +123,15 @@ class RegistrationOptions:
                          face C 0.1-0.25 worse); on 8 of them "similarity" 2.17 / 0.97 / 3.89 and
                          "similarity_warp" 2.00 / 1.02 / 3.12 vs affine 2.86 / 1.86 / 2.55 (real
                          people better, stretched faces worse: for real people only)
-    landmark_warp      : weight of the landmarks against the smoothness (stiffness 1) in
-                         :func:`landmark_warp` (0: no warp). 100 (default) nearly interpolates
-                         them; measured 1 / 3 / 10 / 100 -> mean p95 2.60 / 2.56 / 2.53 / 2.51
-                         (meshes), 1000 the same as 100. As a start alone (rest "affine") it
-                         changes nothing (the stiff first steps undo it)
+    landmark_warp      : the warp's landmark weight (against the smoothness at stiffness 1 in
+                         :func:`landmark_warp`) is this times the last coarse step's landmark
+                         weight / stiffness (0: no warp): 20 x 5 = 100 with the default schedule,
+                         nearly interpolating; a schedule that trusts the landmarks less (the
+                         landmark proposal's fit) warps less, one that ignores them not at all.
+                         Only landmarks of full weight (``landmark_weights`` >= 1: placed or
+                         confirmed, not proposed) take part. Measured 1 / 3 / 10 / 100 -> mean
+                         p95 2.60 / 2.56 / 2.53 / 2.51 (meshes), 1000 the same as 100. As a start
+                         alone (rest "affine") it changes nothing (the stiff first steps undo it)
     deformation_smoothness : weight (times the step's stiffness) of Sumner-Popovic's smoothness:
                          deformation gradients of adjacent triangles (``deformation_pairs``: sharing
                          an "edge" or a "vertex") kept alike. Measured worse on every ground-truth
@@ -186,7 +190,7 @@ class RegistrationOptions:
     landmark_release: float = 1.0
     confidence_floor: float = 0.1
     boundary_rows_openings: bool = False
-    landmark_warp: float = 100.0
+    landmark_warp: float = 20.0
     workers: int = 1
 
     def __post_init__(self):
@@ -712,17 +716,23 @@ def _orient(index: SurfaceIndex, points, normals, max_distance) -> tuple[Surface
     return index, False
 
 
-def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weight: float) -> FloatArray:
+def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weight: float,
+                  use=None) -> FloatArray:
     """(n, 3) float: the level deformed by its landmarks and smoothness alone (no surface data).
 
     Minimises ``E_s + landmark_weight * E_m`` (stiffness 1; a term that depends on the current
     shape, like the edge lengths', linearised at the rest shape): the smoothness term extends
     the landmarks' displacement over the template (to the rim, where no landmark is).
+
+    target_landmarks : (k, 3) float
+    use              : (k,) bool  the landmarks that take part (None: all)
     """
     import scipy.sparse as sp
 
-    matrix = (fit.smooth + landmark_weight * fit.landmarks_gram + sp.identity(fit.size) * 1e-9).tocsr()
-    rhs = fit.smooth_rhs(fit.rest) + 1e-9 * fit.rest_z + landmark_weight * (fit.landmarks.T @ (fit.landmark_scale[:, None] * target_landmarks))
+    rows = fit.landmarks if use is None else (sp.diags(np.asarray(use, dtype=np.float64)) @ fit.landmarks).tocsr()
+    matrix = (fit.smooth + landmark_weight * (rows.T @ rows) + sp.identity(fit.size) * 1e-9).tocsr()
+    rhs = (fit.smooth_rhs(fit.rest) + 1e-9 * fit.rest_z
+           + landmark_weight * (rows.T @ (fit.landmark_scale[:, None] * target_landmarks)))
     return _Factor(matrix).solve(rhs)[:fit.n]
 
 
@@ -936,8 +946,14 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     coarse_rest = placement.apply(coarse_neutral)
     coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
     x_start = coarse_rest.copy()
-    if options.landmark_warp > 0 and coarse_fit.parts:          # (no smoothness term: nothing to extend them)
-        x_start = landmark_warp(coarse_fit, landmarks, options.landmark_warp)
+    # the warp trusts the landmarks as the schedule's last (most detailed) coarse step does, and
+    # only those of full weight (placed or confirmed, not proposals still to be checked); no warp
+    # without a smoothness term (nothing would extend the landmarks' displacement)
+    last = options.coarse_schedule[-1]
+    warp_weight = options.landmark_warp * last.landmark_weight / max(last.stiffness, 1e-12)
+    trusted = None if landmark_weights is None else landmark_weights >= 1.0
+    if warp_weight > 0 and coarse_fit.parts and (trusted is None or trusted.any()):
+        x_start = landmark_warp(coarse_fit, landmarks, warp_weight, trusted)
     if warped_rest:
         coarse_rest = x_start.copy()
         coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
