@@ -111,8 +111,8 @@ def test_new_options_are_validated():
 def test_the_warp_uses_only_landmarks_of_full_weight(case, template):
     """Proposed landmarks (weight < 1, still to be checked) do not shape the rest; placed ones do."""
     index = SurfaceIndex.from_mesh(case.mesh)
-    options = RegistrationOptions(dense=False)
-    unwarped = RegistrationOptions(dense=False, landmark_warp=0.0)
+    options = RegistrationOptions(dense=False, rest_placement="warp")
+    unwarped = RegistrationOptions(dense=False, rest_placement="warp", landmark_warp=0.0)
     half = np.full(len(case.landmarks), 0.5)
     np.testing.assert_array_equal(register(index, case.landmarks, template, options, landmark_weights=half).coarse,
                                   register(index, case.landmarks, template, unwarped, landmark_weights=half).coarse)

@@ -113,8 +113,8 @@ class RegistrationOptions:
                          vertices around them). Measured on the shared targets: 2-38 folds -> 0
                          with the mean fit error unchanged to 0.003% of face size, in 0.1-0.2 s
     rest_placement     : the rest shape ``x_rest`` that the smoothness holds the displacement to:
-                         "affine" (the affinely placed template), "similarity" (the similarly
-                         placed one; the affine start is unused), "warp" (default: the affine
+                         "affine" (default: the affinely placed template), "similarity" (the
+                         similarly placed one; the affine start is unused), "warp" (the affine
                          placement deformed by :func:`landmark_warp` onto the landmarks, also the
                          start of the fit), "similarity_warp" (the same from the similarity).
                          Measured (benchmarks/registration.py, mean correspondence p95 of the 14
@@ -122,7 +122,12 @@ class RegistrationOptions:
                          affine 2.73 / 3.04 / 3.72, warp 2.51 / 2.69 / 3.32 (better on 11 of 14;
                          face C 0.1-0.25 worse); on 8 of them "similarity" 2.17 / 0.97 / 3.89 and
                          "similarity_warp" 2.00 / 1.02 / 3.12 vs affine 2.86 / 1.86 / 2.55 (real
-                         people better, stretched faces worse: for real people only)
+                         people better, stretched faces worse: for real people only).
+                         "warp" is not the default because it amplifies landmark error: with the
+                         landmarks perturbed by 1 / 2 / 3% of face size (RMS, as careful clicking
+                         gives) on faces A, C, E, mean p95 affine 2.31 / 2.87 / 3.78 vs warp
+                         2.27 / 3.15 / 4.30 (scratch run of ground_truth with LANDMARK_NOISE
+                         raised): use it with exact landmarks (e.g. from a scanner's markers)
     landmark_warp      : the warp's landmark weight (against the smoothness at stiffness 1 in
                          :func:`landmark_warp`) is this times the last coarse step's landmark
                          weight / stiffness (0: no warp): 20 x 5 = 100 with the default schedule,
@@ -185,7 +190,7 @@ class RegistrationOptions:
     deformation_smoothness: float = 0.0
     deformation_identity: float = 0.0
     deformation_pairs: str = "edge"
-    rest_placement: str = "warp"
+    rest_placement: str = "affine"
     boundary_rows: str = "one_sided"
     landmark_release: float = 1.0
     confidence_floor: float = 0.1
