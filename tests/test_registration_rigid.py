@@ -125,3 +125,33 @@ def test_scaled_icp_and_affine_icp_align_a_surface(scale):
     assert np.abs(fit.apply(points) - truth.apply(points)).max() < 2e-3 * scale
     affine, _ = affine_icp(points, normals, index, fit, landmarks, target_landmarks, max_distance=0.3 * scale)
     assert np.abs(affine.apply(points) - truth.apply(points)).max() < 5e-3 * scale
+
+
+def test_rest_placement_blends_from_similarity_to_affine_by_anisotropy():
+    from faceapp.core.rigid import ANISOTROPIC_STRETCH, ISOTROPIC_STRETCH, adaptive_rest_fraction, blended_placement
+
+    rotation = Rotation.from_euler("xyz", [20, -35, 70], degrees=True).as_matrix()
+    similarity = Similarity(37.0, rotation, [1.0, -2.0, 3.0])
+    centre = np.array([0.3, 0.1, -0.2])
+
+    def stretched(ratio):
+        return Affine(similarity.linear @ np.diag([ratio, 1.0, 1.0]), similarity.translation)
+
+    # even scaling relative to the similarity is no anisotropy: the similarity rest
+    assert adaptive_rest_fraction(similarity, Affine(similarity.linear * 1.3, similarity.translation)) == 0.0
+    assert adaptive_rest_fraction(similarity, stretched(ISOTROPIC_STRETCH - 0.01)) == 0.0
+    assert adaptive_rest_fraction(similarity, stretched(ANISOTROPIC_STRETCH + 0.01)) == 1.0
+    middle = [adaptive_rest_fraction(similarity, stretched(r)) for r in np.linspace(1.11, 1.19, 9)]
+    assert np.all(np.diff(middle) > 0) and 0 < middle[0] < middle[-1] < 1
+    # a squeeze counts as a stretch (the ratio of the extremes)
+    assert adaptive_rest_fraction(similarity, stretched(1 / 1.3)) == 1.0
+
+    affine = stretched(1.3)
+    np.testing.assert_allclose(blended_placement(similarity, affine, 1.0, centre).matrix, affine.matrix)
+    np.testing.assert_allclose(blended_placement(similarity, affine, 0.0, centre).matrix, similarity.matrix)
+    half = blended_placement(similarity, affine, 0.5, centre)
+    # stretches blend geometrically, the centre maps half way between its two images
+    relative = np.linalg.svd(np.linalg.solve(similarity.linear, half.linear), compute_uv=False)
+    np.testing.assert_allclose(sorted(relative), sorted([np.sqrt(1.3), 1.0, 1.0]), rtol=1e-9)
+    np.testing.assert_allclose(half.apply(centre[None])[0],
+                               0.5 * (similarity.apply(centre[None])[0] + affine.apply(centre[None])[0]))

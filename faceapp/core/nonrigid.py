@@ -41,7 +41,8 @@ import numpy as np
 
 from faceapp.core.correspondence import SurfaceIndex, compatible_matches
 from faceapp.core.geometry import vertex_normals
-from faceapp.core.rigid import Affine, Similarity, affine_icp, scaled_icp, similarity_from_points
+from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
+                                similarity_from_points)
 from faceapp.core.types import FloatArray, as_finite_points
 
 SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length", "none")
@@ -128,6 +129,14 @@ class RegistrationOptions:
                          gives) on faces A, C, E, mean p95 affine 2.31 / 2.87 / 3.78 vs warp
                          2.27 / 3.15 / 4.30 (scratch run of ground_truth with LANDMARK_NOISE
                          raised): use it with exact landmarks (e.g. from a scanner's markers)
+    rest_affine_fraction : with rest "affine" (or "warp"): how far from the similarity toward the
+                         affine placement the rest (and start) is put, 0-1 (matrix power of the
+                         stretch); None (default) chooses it by the affine's anisotropy
+                         (:func:`faceapp.core.rigid.adaptive_rest_fraction`: the similarity for
+                         faces of the template's proportions, the affine for unevenly stretched
+                         ones; "warp" keeps 1). Measured on the 14 ground-truth cases (mean p95,
+                         meshes / clouds / stretched): affine 2.73 / 3.04 / 3.72 -> adaptive
+                         2.16 / 2.21 / 3.80; fixed 0.25 / 0.5 trade stretched faces for others
     landmark_warp      : the warp's landmark weight (against the smoothness at stiffness 1 in
                          :func:`landmark_warp`) is this times the last coarse step's landmark
                          weight / stiffness (0: no warp): 20 x 5 = 100 with the default schedule,
@@ -196,6 +205,7 @@ class RegistrationOptions:
     confidence_floor: float = 0.1
     boundary_rows_openings: bool = False
     landmark_warp: float = 20.0
+    rest_affine_fraction: float | None = None
     workers: int = 1
 
     def __post_init__(self):
@@ -223,6 +233,8 @@ class RegistrationOptions:
             raise ValueError("confidence_floor must be in [0, 1]")
         if self.landmark_warp < 0:
             raise ValueError("landmark_warp must be non-negative")
+        if self.rest_affine_fraction is not None and not 0 <= self.rest_affine_fraction <= 1:
+            raise ValueError("rest_affine_fraction must be None (adaptive) or in [0, 1]")
         if not 0 <= self.landmark_release <= 1:
             raise ValueError("landmark_release must be in [0, 1]")
         if self.boundary_rows not in ("one_sided", "curve"):
@@ -266,6 +278,8 @@ class RegistrationResult:
                           fraction of the face size
     face_size           : diagonal of the target landmarks' bounding box
     flipped_normals     : the target's normals were found to point inward and were reversed
+    rest_fraction       : how far from the similarity toward the affine the rest shape was placed
+                          (:func:`faceapp.core.rigid.adaptive_rest_fraction` unless set)
     """
 
     dense: FloatArray
@@ -278,6 +292,7 @@ class RegistrationResult:
     face_size: float
     flipped_normals: bool = False
     residual: float = 0.0
+    rest_fraction: float = 1.0
 
 
 def landmark_confidence_weights(confidence, floor: float = 0.1) -> FloatArray:
@@ -947,6 +962,13 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     if options.curvature_filter and not index.is_points:
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
     placement = similarity if options.rest_placement in ("similarity", "similarity_warp") else affine
+    rest_fraction = 0.0 if placement is similarity else 1.0
+    if options.rest_placement in ("affine", "warp"):
+        if options.rest_affine_fraction is not None:
+            rest_fraction = options.rest_affine_fraction
+        elif options.rest_placement == "affine":
+            rest_fraction = adaptive_rest_fraction(similarity, affine)
+        placement = blended_placement(similarity, affine, rest_fraction, template_landmarks.mean(axis=0))
     warped_rest = options.rest_placement in ("warp", "similarity_warp")
     coarse_rest = placement.apply(coarse_neutral)
     coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
@@ -993,7 +1015,8 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
                "nonrigid_coarse": totals.get("coarse", 0.0), "nonrigid_dense": totals.get("dense", 0.0)}
     return RegistrationResult(dense=x_dense, coarse=x_coarse, similarity=similarity, affine=affine,
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
-                              face_size=face_size, flipped_normals=flipped, residual=residual)
+                              face_size=face_size, flipped_normals=flipped, residual=residual,
+                              rest_fraction=rest_fraction)
 
 
 def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,

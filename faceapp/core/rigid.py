@@ -157,6 +157,47 @@ class Affine:
         return _homogeneous(self.linear, self.translation)
 
 
+#: anisotropy of the affine fit relative to the similarity (largest / smallest stretch) up to
+#: which the rest shape is the similarity placement, and from which it is the affine one (see
+#: :func:`adaptive_rest_fraction`)
+ISOTROPIC_STRETCH = 1.10
+ANISOTROPIC_STRETCH = 1.20
+
+
+def adaptive_rest_fraction(similarity: Similarity, affine: "Affine") -> float:
+    """How far toward the affine fit the registration's rest shape is placed, in [0, 1].
+
+    A face whose affine fit stretches the template about evenly (the ratio of its largest to
+    smallest stretch at most :data:`ISOTROPIC_STRETCH`) is a face of the template's proportions:
+    the affine's small anisotropy then mostly fits the rim's identity differences, which the
+    non-rigid stage follows better from the similarity. A face stretched unevenly (ratio at least
+    :data:`ANISOTROPIC_STRETCH`: a stylised character, a long or wide face) needs the affine's
+    stretch in its rest. In between: a smoothstep blend (:func:`blended_placement`).
+    """
+    stretches = np.linalg.svd(np.linalg.solve(similarity.linear, affine.linear), compute_uv=False)
+    ratio = float(stretches.max() / stretches.min())
+    t = np.clip((ratio - ISOTROPIC_STRETCH) / (ANISOTROPIC_STRETCH - ISOTROPIC_STRETCH), 0.0, 1.0)
+    return float(t * t * (3.0 - 2.0 * t))
+
+
+def blended_placement(similarity: Similarity, affine: "Affine", fraction: float, centre) -> "Affine":
+    """The placement ``fraction`` of the way from ``similarity`` to ``affine`` (0: the similarity,
+    1: the affine): linear part ``S (S^-1 A)^fraction`` (a matrix power, so stretches blend
+    geometrically), and ``centre`` (3,) maps to the same blend of its two images."""
+    from scipy.linalg import fractional_matrix_power
+
+    fraction = float(fraction)
+    if fraction >= 1.0:
+        return affine
+    if fraction <= 0.0:
+        return Affine.from_similarity(similarity)
+    relative = np.linalg.solve(similarity.linear, affine.linear)
+    linear = similarity.linear @ np.real(fractional_matrix_power(relative, fraction))
+    c = np.asarray(centre, dtype=np.float64).reshape(3)
+    image = (1.0 - fraction) * similarity.apply(c[None])[0] + fraction * affine.apply(c[None])[0]
+    return Affine(linear, image - linear @ c)
+
+
 def similarity_from_points(source, target, weights=None) -> Similarity:
     """The similarity ``T`` minimising ``sum_i w_i |T(source_i) - target_i|^2`` (Umeyama 1991).
 

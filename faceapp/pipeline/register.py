@@ -282,6 +282,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "warnings": warnings,
             "similarity_scale": result.similarity.scale,
             "affine_stretches": [float(s) / result.similarity.scale for s in result.affine.singular_values],
+            "rest_affine_fraction": float(result.rest_fraction),
             "options": _options_json(options),
         },
         "timings_s": timings,
