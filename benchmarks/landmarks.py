@@ -226,7 +226,12 @@ def main(argv=None) -> int:
     if fit_lines:
         print("\nregistration (register_target, default options) with the proposal vs the true/hand-placed "
               "landmarks, % of the true face size; goal: auto within 10% of true (ratio <= 1.10)")
-        print("\n".join(fit_lines))
+        print("\n".join(line for line, _ in fit_lines))
+        for label, start in (("ground truth (correspondence)", "correspondence"), ("shared targets (fit error)", "fit")):
+            ratios = [r for line, r in fit_lines if line[23:].startswith(start)]
+            if ratios:
+                print(f"ratio auto/true, {label}: median {np.median(ratios):.2f}, max {max(ratios):.2f}, "
+                      f"{sum(r <= 1.10 for r in ratios)} of {len(ratios)} within 1.10")
     return 0
 
 
@@ -236,8 +241,9 @@ def _registration(target, landmarks, template):
     return run_registration(target, landmarks, template=template)
 
 
-def _correspondence_line(case, template, proposal) -> str:
-    """Ground truth: the correspondence error (dense vertex to its true position) with both landmark sets."""
+def _correspondence_line(case, template, proposal) -> tuple[str, float]:
+    """Ground truth: the correspondence error (dense vertex to its true position) with both landmark
+    sets; (table line, ratio auto / true)."""
     from faceapp.core import metrics
     from faceapp.core.landmarks import LandmarkSet
 
@@ -249,11 +255,12 @@ def _correspondence_line(case, template, proposal) -> str:
                                            case.face_size)
     ratio = out["auto"]["mean"] / out["true"]["mean"]
     return (f"{case.name:22s} correspondence auto {100 * out['auto']['mean']:.2f} / p95 {100 * out['auto']['p95']:.2f}"
-            f"   true {100 * out['true']['mean']:.2f} / p95 {100 * out['true']['p95']:.2f}   ratio {ratio:.2f}")
+            f"   true {100 * out['true']['mean']:.2f} / p95 {100 * out['true']['p95']:.2f}   ratio {ratio:.2f}"), ratio
 
 
-def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> str:
-    """Shared target: the fit error (conformed template to the target) with both landmark sets."""
+def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> tuple[str, float]:
+    """Shared target: the fit error (conformed template to the target) with both landmark sets;
+    (table line, ratio auto / hand)."""
     from faceapp.io.landmarks import read_landmarks
 
     out = {}
@@ -266,7 +273,7 @@ def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> str:
     ratio = out["auto"][0] / out["hand"][0]
     return (f"{folder:22s} fit error auto {100 * out['auto'][0]:.3f} / p95 {100 * out['auto'][1]:.2f} "
             f"({out['auto'][2]} flips, {out['auto'][3]})   hand {100 * out['hand'][0]:.3f} / p95 "
-            f"{100 * out['hand'][1]:.2f} ({out['hand'][2]} flips, {out['hand'][3]})   ratio {ratio:.2f}")
+            f"{100 * out['hand'][1]:.2f} ({out['hand'][2]} flips, {out['hand'][3]})   ratio {ratio:.2f}"), ratio
 
 
 if __name__ == "__main__":

@@ -167,6 +167,17 @@ def test_combined_confidence_follows_agreement():
     assert 0.5 < confidence[3] <= 0.7
 
 
+def test_fit_options_rest_on_the_affine_placement_unless_told():
+    from faceapp.core.landmark_fit import fit_options
+    from faceapp.core.nonrigid import RegistrationOptions
+
+    for weight in (1.0, 0.0):
+        options = fit_options(weight)
+        assert options.rest_affine_fraction == 1.0 and options.rest_placement == "affine"
+        assert not options.dense
+    assert fit_options(base=RegistrationOptions(rest_affine_fraction=0.25)).rest_affine_fraction == 0.25
+
+
 def test_refine_proposal_carries_the_neighbours_along(identity, template):
     """The proposed mouth is 6% too low; the user drags both mouth corners to their true place:
     the other lip landmarks follow, the eyes and brows stay where they were."""

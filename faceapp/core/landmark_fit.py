@@ -44,6 +44,14 @@ FIT_ITERATIONS = 6
 #: Measured 0.5 / 1 / 2 on the 21 faces: median of medians 0.89 / 0.93 / 1.02%, the shared
 #: targets' mean median 1.68 / 1.58 / 1.53%; 1 is the balance
 FIT_LANDMARK_WEIGHT = 1.0
+#: the fit's rest shape: the affine placement (``RegistrationOptions.rest_affine_fraction`` 1),
+#: not the registration's adaptive blend toward the similarity. Measured (benchmarks/landmarks.py,
+#: 14 ICT ground-truth cases / 6 human shared targets, mean of the per-face median errors):
+#: adaptive 0.84 / 1.62%, affine 0.82 / 1.62% (face C's three cases 1.05-1.11 -> 0.91-0.96%,
+#: the stretched cloud 1.65 -> 1.54%; the similarity, 0: stretched faces 0.76-0.84 -> 0.90-1.13%).
+#: The fit follows the detector's landmarks with stiff steps, and the affine rest keeps the
+#: proportions they give; every constant here was measured with it
+FIT_REST_AFFINE_FRACTION = 1.0
 #: the geometric start: face size (diagonal of the 44 landmarks' bounding box) per head width
 #: at the nose-tip height (1-99 percentile extent across the symmetry plane, in a slab of 6% of
 #: the object's size). Measured 0.76-0.97 on 7 shared heads and busts, 0.81-1.13 on ICT faces
@@ -108,7 +116,8 @@ def fit_options(landmark_weight: float = FIT_LANDMARK_WEIGHT, base=None):
 
     landmark_weight : multiplier of every landmark's weight (0: the surface alone places the
                       template; the rigid and affine stages then ignore the landmarks too)
-    base            : options to start from (default RegistrationOptions())
+    base            : options to start from (default RegistrationOptions()); its
+                      ``rest_affine_fraction`` is kept when set, else :data:`FIT_REST_AFFINE_FRACTION`
     """
     from faceapp.core.nonrigid import RegistrationOptions, ScheduleStep
 
@@ -117,7 +126,8 @@ def fit_options(landmark_weight: float = FIT_LANDMARK_WEIGHT, base=None):
     # landmark_share must stay positive (the affine fit needs a weight); 1e-4 makes the
     # surface pairs carry the rigid and affine stages when there are no landmarks to trust
     share = base.landmark_share if landmark_weight > 0 else 1e-4
-    return replace(base, coarse_schedule=schedule, dense=False, landmark_share=share)
+    rest = base.rest_affine_fraction if base.rest_affine_fraction is not None else FIT_REST_AFFINE_FRACTION
+    return replace(base, coarse_schedule=schedule, dense=False, landmark_share=share, rest_affine_fraction=rest)
 
 
 # ---------------------------------------------------------------------------- geometry
