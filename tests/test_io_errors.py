@@ -13,7 +13,7 @@ import pytest
 
 from faceapp.cli.main import main
 from faceapp.core.mesh import Mesh
-from faceapp.errors import (EmptyMeshError, FaceIndexError, MeshFileError, MeshFormatError, MeshLoadError,
+from faceapp.errors import (EmptyMeshError, FaceIndexError, MeshFileError, MeshFormatError,
                             MeshTooLargeError, NonFiniteCoordinatesError, TruncatedMeshError, UnknownFormatError)
 from faceapp.io.meshes import load_mesh, save_mesh
 
