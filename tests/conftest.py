@@ -11,6 +11,7 @@ Fixtures:
     ict_dir      shared_data / "ict-facekit"
     target_file  target_file("nefertiti") -> the one mesh file in that shared target folder
     make_file    make_file("name.obj", "text or bytes") -> a file in tmp_path
+    template     the bundled template (``faceapp.io.template.load_template()``), loaded once
 """
 
 from __future__ import annotations
@@ -32,6 +33,13 @@ import pytest  # noqa: E402
 import faceapp  # noqa: E402
 
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".off", ".glb", ".gltf", ".vtk", ".vtp"}
+
+
+@pytest.fixture(scope="session")
+def template():
+    from faceapp.io.template import load_template
+
+    return load_template()
 
 
 @pytest.fixture(scope="session")

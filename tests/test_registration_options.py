@@ -18,13 +18,6 @@ import ground_truth  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def template():
-    from faceapp.io.template import load_template
-
-    return load_template()
-
-
-@pytest.fixture(scope="module")
 def case(template):
     return ground_truth.make_case("remesh5k_A", template)
 
