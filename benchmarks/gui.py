@@ -63,13 +63,27 @@ def window_open(repeat: int) -> list[float]:
 
 
 def wait_until(predicate, timeout: float) -> None:
-    from PySide6.QtTest import QTest
+    """Run a real event loop (as the application's own) until ``predicate()``: polling with
+    ``QTest.qWait`` instead starves the window's worker threads (measured: a fit 44-74 s instead
+    of 10 s, the transfer after it 54-73 s instead of 1.4 s)."""
+    from PySide6.QtCore import QEventLoop, QTimer
 
     deadline = time.perf_counter() + timeout
-    while not predicate():
-        if time.perf_counter() > deadline:
-            raise SystemExit("timed out")
-        QTest.qWait(20)
+    loop = QEventLoop()
+    timer = QTimer()
+    timer.setInterval(20)
+
+    def check():
+        if predicate() or time.perf_counter() > deadline:
+            loop.quit()
+
+    timer.timeout.connect(check)
+    timer.start()
+    if not predicate():
+        loop.exec()
+    timer.stop()
+    if not predicate():
+        raise SystemExit("timed out")
 
 
 def in_window(target: str) -> dict:

@@ -10,6 +10,7 @@ responsive. Cancel stops it at the next iteration. The parameter widgets edit th
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -21,6 +22,10 @@ from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QComboBox, QDoubleS
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
 from faceapp.gui.workers import error_text, start_worker
+
+#: the viewport shows the deforming template at most this often (seconds): every iteration
+#: drawn would cost the fit more than its own computation under a software renderer
+STEP_DRAW_INTERVAL = 0.2
 
 #: (option, label, minimum, maximum, step, decimals, tooltip) of the numeric option fields
 NUMBER_FIELDS = (
@@ -127,6 +132,7 @@ class FitPanel(QWidget):
         self.steps_seen = 0
         self.frames_drawn = 0
         self._pending_step = None
+        self._last_draw = 0.0
         self._loading = False
         self._editing = False
         self._outcome = ""  # how the last run ended when it did not finish ("Cancelled...")
@@ -381,13 +387,17 @@ class FitPanel(QWidget):
         if self._stale():
             return
         self.steps_seen += 1
+        first = self._pending_step is None
         self._pending_step = step
-        QTimer.singleShot(0, self._draw_pending)  # draw only the newest step if several queued up
+        if first:  # draw only the newest step, at most every STEP_DRAW_INTERVAL
+            wait = STEP_DRAW_INTERVAL - (time.perf_counter() - self._last_draw)
+            QTimer.singleShot(max(0, int(1000 * wait)), self._draw_pending)
 
     def _draw_pending(self) -> None:
         step, self._pending_step = self._pending_step, None
         if step is None or self._stale():
             return
+        self._last_draw = time.perf_counter()
         self.window.scene.set_template_vertices(step.vertices, step.level)
         self.frames_drawn += 1
         self.progress.setValue(min(99, int(100 * self.steps_seen / self._total)))
