@@ -63,26 +63,10 @@ def window_open(repeat: int) -> list[float]:
 
 
 def wait_until(predicate, timeout: float) -> None:
-    """Run a real event loop (as the application's own) until ``predicate()``: polling with
-    ``QTest.qWait`` instead starves the window's worker threads (measured: a fit 44-74 s instead
-    of 10 s, the transfer after it 54-73 s instead of 1.4 s)."""
-    from PySide6.QtCore import QEventLoop, QTimer
+    """Run a real event loop until ``predicate()`` (:func:`faceapp.gui.workers.wait_until`)."""
+    from faceapp.gui.workers import wait_until as wait_in_event_loop
 
-    deadline = time.perf_counter() + timeout
-    loop = QEventLoop()
-    timer = QTimer()
-    timer.setInterval(20)
-
-    def check():
-        if predicate() or time.perf_counter() > deadline:
-            loop.quit()
-
-    timer.timeout.connect(check)
-    timer.start()
-    if not predicate():
-        loop.exec()
-    timer.stop()
-    if not predicate():
+    if not wait_in_event_loop(predicate, timeout):
         raise SystemExit("timed out")
 
 

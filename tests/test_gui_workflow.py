@@ -30,14 +30,12 @@ LANDMARKS = Path(__file__).parent / "data" / "landmarks"
 
 
 # ---------------------------------------------------------------------------------- helpers
-def wait_until(predicate, timeout: float = 120.0, step_ms: int = 20) -> None:
-    import time
+def wait_until(predicate, timeout: float = 120.0) -> None:
+    """Wait in a real event loop (qWait polling would starve the window's workers)."""
+    from faceapp.gui.workers import wait_until as wait_in_event_loop
 
-    deadline = time.perf_counter() + timeout
-    while not predicate():
-        if time.perf_counter() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s")
-        QTest.qWait(step_ms)
+    if not wait_in_event_loop(predicate, timeout):
+        raise AssertionError(f"timed out after {timeout:.0f} s")
 
 
 def grab(widget) -> np.ndarray:

@@ -27,7 +27,7 @@ import faceapp.gui  # noqa: F401  (sets QT_API=pyside6 before qtpy/pyvistaqt are
 from PySide6.QtCore import QSettings, Qt, QTimer
 from PySide6.QtGui import QAction, QActionGroup, QBrush, QColor, QIcon, QKeySequence
 from PySide6.QtWidgets import (QApplication, QComboBox, QDockWidget, QFileDialog, QFormLayout, QLabel, QListWidget,
-                               QListWidgetItem, QMainWindow, QMessageBox, QProgressBar, QPushButton, QScrollArea,
+                               QListWidgetItem, QMainWindow, QMessageBox, QPushButton, QScrollArea,
                                QStackedWidget, QVBoxLayout, QWidget)
 from pyvistaqt import QtInteractor
 
@@ -401,9 +401,10 @@ class MainWindow(QMainWindow):
         self.view_menu.addAction(self.timeline_dock.toggleViewAction())
 
     def _build_status_bar(self) -> None:
-        self.busy_bar = QProgressBar()
-        self.busy_bar.setRange(0, 0)  # busy indicator while a background job runs
-        self.busy_bar.setMaximumWidth(120)
+        # what runs in the background, as still text: an animated (indeterminate) progress bar
+        # makes Qt recompose the whole OpenGL window at every animation step, which under a
+        # software renderer cost a running fit ~25% of its time and ~40% of the CPU
+        self.busy_bar = QLabel()
         self.busy_bar.setVisible(False)
         self.mesh_label = QLabel()
         self.statusBar().addPermanentWidget(self.busy_bar)
@@ -457,6 +458,7 @@ class MainWindow(QMainWindow):
         if self.closed:
             return
         self.busy_bar.setVisible(bool(self._busy))
+        self.busy_bar.setText("Working: " + "; ".join(self._busy.values()) if self._busy else "")
         self.busy_bar.setToolTip("; ".join(self._busy.values()))
 
     # ------------------------------------------------------------------ viewport

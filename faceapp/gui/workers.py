@@ -68,3 +68,32 @@ def error_text(error: BaseException) -> str:
     if isinstance(error, FaceappError):
         return text
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, poll_ms: int = 20) -> bool:
+    """Process events in a real event loop (as the application's own) until ``predicate()`` or
+    ``timeout`` seconds; returns ``predicate()``. For scripts and tests that drive the window.
+
+    Waiting with ``QTest.qWait`` in a loop instead starves the worker threads (measured: a fit
+    of 3 s took 44-74 s, the expression transfer after it 54-73 s instead of 1.2 s).
+    """
+    import time
+
+    from PySide6.QtCore import QEventLoop, QTimer
+
+    if predicate():
+        return True
+    deadline = time.perf_counter() + timeout
+    loop = QEventLoop()
+    timer = QTimer()
+    timer.setInterval(poll_ms)
+
+    def check():
+        if predicate() or time.perf_counter() > deadline:
+            loop.quit()
+
+    timer.timeout.connect(check)
+    timer.start()
+    loop.exec()
+    timer.stop()
+    return bool(predicate())
