@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QMimeData, QPointF, Qt, QThreadPool, QTimer, QUrl
 from PySide6.QtGui import QDragEnterEvent, QDropEvent, QImage
-from PySide6.QtWidgets import QApplication, QMessageBox
+from PySide6.QtWidgets import QApplication
 
 from faceapp.gui import main_window as main_window_module
 from faceapp.gui.main_window import STEPS, MainWindow
+from gui_helpers import DialogAnswer
 
 pytestmark = pytest.mark.gui
 
@@ -48,26 +49,6 @@ def foreground_fraction(image: np.ndarray) -> float:
 
 def distinct_colours(image: np.ndarray) -> int:
     return len(np.unique(image.reshape(-1, 3), axis=0))
-
-
-class MessageBoxCloser:
-    """Closes every modal message box that appears, keeping its text (polls with a timer)."""
-
-    def __init__(self):
-        self.texts: list[str] = []
-        self.timer = QTimer()
-        self.timer.setInterval(50)
-        self.timer.timeout.connect(self._close)
-        self.timer.start()
-
-    def _close(self):
-        box = QApplication.activeModalWidget()
-        if isinstance(box, QMessageBox):
-            self.texts.append(box.text())
-            box.accept()
-
-    def stop(self):
-        self.timer.stop()
 
 
 def test_window_shows_the_template_face(window):
@@ -157,7 +138,7 @@ def test_a_bad_file_shows_the_reason_and_the_window_stays_up(window, qtbot, make
     good = target_file("suzanne")
     assert window.open_file(good)
     path = make_file(name, content) if content is not None else tmp_path / name
-    closer = MessageBoxCloser()
+    closer = DialogAnswer()
     try:
         assert window.open_file(path) is False
     finally:

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QPoint, QPointF, Qt, QTimer
 from PySide6.QtGui import QImage
-from PySide6.QtWidgets import QApplication, QMessageBox
+from PySide6.QtWidgets import QMessageBox
 from PySide6.QtTest import QTest
 
 from faceapp.gui.main_window import MainWindow
+from gui_helpers import DialogAnswer
 from faceapp.gui.picking import world_to_widget
 
 pytestmark = pytest.mark.gui
@@ -67,34 +68,6 @@ def shot(win, name: str, folder: Path) -> np.ndarray:
 def shots(tmp_path) -> Path:
     keep = os.environ.get("FACEAPP_GUI_SHOTS")
     return Path(keep) if keep else tmp_path / "shots"
-
-
-class DialogAnswer:
-    """Answers every modal message box that appears (keeping its text) with ``button``."""
-
-    def __init__(self, button=None):
-        self.button = button
-        self.texts: list[str] = []
-        self.timer = QTimer()
-        self.timer.setInterval(30)
-        self.timer.timeout.connect(self._answer)
-        self.timer.start()
-
-    def _answer(self):
-        box = QApplication.activeModalWidget()
-        if isinstance(box, QMessageBox):
-            self.texts.append(box.text())
-            target = box.button(self.button) if self.button is not None else None
-            (target.click() if target is not None else box.accept())
-
-    def stop(self):
-        self.timer.stop()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.stop()
 
 
 def new_window(qtbot, tmp_path) -> MainWindow:
