@@ -227,8 +227,9 @@ def main(argv=None) -> int:
         print("\nregistration (register_target, default options) with the proposal vs the true/hand-placed "
               "landmarks, % of the true face size; goal: auto within 10% of true (ratio <= 1.10)")
         print("\n".join(line for line, _ in fit_lines))
-        for label, start in (("ground truth (correspondence)", "correspondence"), ("shared targets (fit error)", "fit")):
-            ratios = [r for line, r in fit_lines if line[23:].startswith(start)]
+        for label, key in (("ground truth, correspondence", "correspondence"), ("ground truth, fit error", "gt_fit"),
+                           ("shared targets, fit error", "fit")):
+            ratios = [r[key] for _, r in fit_lines if key in r]
             if ratios:
                 print(f"ratio auto/true, {label}: median {np.median(ratios):.2f}, max {max(ratios):.2f}, "
                       f"{sum(r <= 1.10 for r in ratios)} of {len(ratios)} within 1.10")
@@ -241,39 +242,47 @@ def _registration(target, landmarks, template):
     return run_registration(target, landmarks, template=template)
 
 
-def _correspondence_line(case, template, proposal) -> tuple[str, float]:
-    """Ground truth: the correspondence error (dense vertex to its true position) with both landmark
-    sets; (table line, ratio auto / true)."""
+def _fit_error(registration, true_size: float) -> tuple[float, float]:
+    """(mean, p95) surface fit error of a registration as fractions of the true face size."""
+    reg = registration.report["registration"]
+    scale = reg["face_size"] / true_size
+    return reg["fit_error"]["mean"] * scale, reg["fit_error"]["p95"] * scale
+
+
+def _correspondence_line(case, template, proposal) -> tuple[str, dict]:
+    """Ground truth: the correspondence error (dense vertex to its true position) and the surface
+    fit error with both landmark sets; (table line, {"correspondence", "gt_fit"}: ratios auto / true)."""
     from faceapp.core import metrics
     from faceapp.core.landmarks import LandmarkSet
 
-    out = {}
+    corr, fit = {}, {}
     for label, landmarks in (("auto", proposal.landmark_set()),
                              ("true", LandmarkSet(names=proposal.names, positions=case.true_landmarks))):
-        result = _registration(case.mesh, landmarks, template).result
-        out[label] = metrics.error_summary(metrics.correspondence_errors(result.dense, case.true_positions["dense"]),
-                                           case.face_size)
-    ratio = out["auto"]["mean"] / out["true"]["mean"]
-    return (f"{case.name:22s} correspondence auto {100 * out['auto']['mean']:.2f} / p95 {100 * out['auto']['p95']:.2f}"
-            f"   true {100 * out['true']['mean']:.2f} / p95 {100 * out['true']['p95']:.2f}   ratio {ratio:.2f}"), ratio
+        registration = _registration(case.mesh, landmarks, template)
+        corr[label] = metrics.error_summary(
+            metrics.correspondence_errors(registration.result.dense, case.true_positions["dense"]), case.face_size)
+        fit[label] = _fit_error(registration, case.face_size)
+    ratios = {"correspondence": corr["auto"]["mean"] / corr["true"]["mean"], "gt_fit": fit["auto"][0] / fit["true"][0]}
+    return (f"{case.name:22s} correspondence auto {100 * corr['auto']['mean']:.2f} / p95 "
+            f"{100 * corr['auto']['p95']:.2f}   true {100 * corr['true']['mean']:.2f} / p95 "
+            f"{100 * corr['true']['p95']:.2f}   ratio {ratios['correspondence']:.2f}   fit error auto "
+            f"{100 * fit['auto'][0]:.3f} true {100 * fit['true'][0]:.3f} ratio {ratios['gt_fit']:.2f}"), ratios
 
 
-def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> tuple[str, float]:
+def _fit_error_line(folder, mesh, template, proposal, truth_path, size) -> tuple[str, dict]:
     """Shared target: the fit error (conformed template to the target) with both landmark sets;
-    (table line, ratio auto / hand)."""
+    (table line, {"fit": ratio auto / hand})."""
     from faceapp.io.landmarks import read_landmarks
 
     out = {}
     for label, landmarks in (("auto", proposal.landmark_set()), ("hand", read_landmarks(truth_path))):
         registration = _registration(mesh, landmarks, template)
         reg = registration.report["registration"]
-        scale = reg["face_size"] / size
-        out[label] = (reg["fit_error"]["mean"] * scale, reg["fit_error"]["p95"] * scale, reg["flipped_triangles"],
-                      reg["status"])
+        out[label] = (*_fit_error(registration, size), reg["flipped_triangles"], reg["status"])
     ratio = out["auto"][0] / out["hand"][0]
     return (f"{folder:22s} fit error auto {100 * out['auto'][0]:.3f} / p95 {100 * out['auto'][1]:.2f} "
             f"({out['auto'][2]} flips, {out['auto'][3]})   hand {100 * out['hand'][0]:.3f} / p95 "
-            f"{100 * out['hand'][1]:.2f} ({out['hand'][2]} flips, {out['hand'][3]})   ratio {ratio:.2f}"), ratio
+            f"{100 * out['hand'][1]:.2f} ({out['hand'][2]} flips, {out['hand'][3]})   ratio {ratio:.2f}"), {"fit": ratio}
 
 
 if __name__ == "__main__":

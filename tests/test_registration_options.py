@@ -98,6 +98,8 @@ def test_new_options_are_validated():
         RegistrationOptions(boundary_rows="two_sided")
     with pytest.raises(ValueError, match="landmark_release"):
         RegistrationOptions(landmark_release=2.0)
+    with pytest.raises(ValueError, match="stretched_affine_regularization"):
+        RegistrationOptions(stretched_affine_regularization=-0.1)
 
 
 
@@ -114,3 +116,31 @@ def test_the_warp_uses_only_landmarks_of_full_weight(case, template):
     assert np.abs(warped - register(index, case.landmarks, template, unwarped, landmark_weights=full).coarse).max() \
         > 1e-3 * case.face_size
     np.testing.assert_array_equal(warped, register(index, case.landmarks, template, options).coarse)
+
+
+def _stretch_ratio(similarity, linear) -> float:
+    stretches = np.linalg.svd(np.linalg.solve(similarity.linear, linear), compute_uv=False)
+    return float(stretches.max() / stretches.min())
+
+
+def test_a_stretched_face_gets_its_affine_refitted_with_a_weaker_pull(case, template):
+    """The adaptive rest refits a stretched face's affine closer to its true stretch; a face of
+    the template's proportions (rest = the similarity) keeps the regularised fit."""
+    stretched = ground_truth.make_case("stretch_y_A", template)
+    index = SurfaceIndex.from_mesh(stretched.mesh)
+    refitted = register(index, stretched.landmarks, template, RegistrationOptions(dense=False))
+    held = register(index, stretched.landmarks, template,
+                    RegistrationOptions(dense=False, stretched_affine_regularization=None))
+    assert refitted.rest_fraction == held.rest_fraction == 1.0
+    rest = np.c_[template.coarse.neutral, np.ones(len(template.coarse.neutral))]
+    true_linear = np.linalg.lstsq(rest, stretched.true_positions["coarse"], rcond=None)[0][:3].T
+    truth = _stretch_ratio(refitted.similarity, true_linear)
+    assert abs(_stretch_ratio(refitted.similarity, refitted.affine.linear) - truth) < \
+        0.5 * abs(_stretch_ratio(held.similarity, held.affine.linear) - truth)
+    assert refitted.iterations["affine"] > held.iterations["affine"]
+
+    normal = [register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template,
+                       RegistrationOptions(dense=False, stretched_affine_regularization=value))
+              for value in (0.03, None)]
+    assert normal[0].rest_fraction == 0.0
+    np.testing.assert_array_equal(normal[0].affine.linear, normal[1].affine.linear)

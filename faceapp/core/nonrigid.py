@@ -137,6 +137,12 @@ class RegistrationOptions:
                          ones; "warp" keeps 1). Measured on the 14 ground-truth cases (mean p95,
                          meshes / clouds / stretched): affine 2.73 / 3.04 / 3.72 -> adaptive
                          2.16 / 2.21 / 3.80; fixed 0.25 / 0.5 trade stretched faces for others
+    stretched_affine_regularization : when the adaptive rest goes toward the affine (fraction > 0),
+                         the affine is refitted with this weaker pull toward the similarity
+                         (None: not refitted). The stronger ``affine_regularization`` keeps the
+                         anisotropy of faces of normal proportions small, so that it tells them
+                         from stretched ones, but it also holds a stretched face's affine short of
+                         its stretch (30% stretches measured 12-16%)
     landmark_warp      : the warp's landmark weight (against the smoothness at stiffness 1 in
                          :func:`landmark_warp`) is this times the last coarse step's landmark
                          weight / stiffness (0: no warp): 20 x 5 = 100 with the default schedule,
@@ -206,6 +212,7 @@ class RegistrationOptions:
     boundary_rows_openings: bool = False
     landmark_warp: float = 20.0
     rest_affine_fraction: float | None = None
+    stretched_affine_regularization: float | None = 0.03
     workers: int = 1
 
     def __post_init__(self):
@@ -235,6 +242,8 @@ class RegistrationOptions:
             raise ValueError("landmark_warp must be non-negative")
         if self.rest_affine_fraction is not None and not 0 <= self.rest_affine_fraction <= 1:
             raise ValueError("rest_affine_fraction must be None (adaptive) or in [0, 1]")
+        if self.stretched_affine_regularization is not None and self.stretched_affine_regularization < 0:
+            raise ValueError("stretched_affine_regularization must be None or non-negative")
         if not 0 <= self.landmark_release <= 1:
             raise ValueError("landmark_release must be in [0, 1]")
         if self.boundary_rows not in ("one_sided", "curve"):
@@ -942,17 +951,31 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         clock.resume("rigid")
     clock.pause()
 
-    # affine
+    # affine, and how far toward it the rest shape goes
     clock.start("affine")
     affine = Affine.from_similarity(similarity)
-    if options.affine_iterations > 0:
-        affine, used = affine_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks, landmarks,
+
+    def fit_affine(regularization: float) -> Affine:
+        fitted, used = affine_icp(coarse_neutral, coarse_normals, index, similarity, template_landmarks, landmarks,
                                   rigid_distance, options.affine_iterations, options.rigid_max_normal_angle,
-                                  options.landmark_share, options.affine_regularization, options.max_stretch,
+                                  options.landmark_share, regularization, options.max_stretch,
                                   tolerance=options.convergence * face_size, landmark_weights=landmark_weights)
-        iterations["affine"] = used
+        iterations["affine"] += used
+        return fitted
+
+    if options.affine_iterations > 0:
+        affine = fit_affine(options.affine_regularization)
+    rest_fraction = 0.0 if options.rest_placement in ("similarity", "similarity_warp") else 1.0
+    if options.rest_placement in ("affine", "warp"):
+        if options.rest_affine_fraction is not None:
+            rest_fraction = options.rest_affine_fraction
+        elif options.rest_placement == "affine":
+            rest_fraction = adaptive_rest_fraction(similarity, affine)
+            if rest_fraction > 0 and options.stretched_affine_regularization is not None and options.affine_iterations:
+                affine = fit_affine(options.stretched_affine_regularization)
+    if options.affine_iterations > 0:
         clock.pause()
-        yield RegistrationStep("affine", used, affine.apply(coarse_neutral), float("nan"), "coarse")
+        yield RegistrationStep("affine", iterations["affine"], affine.apply(coarse_neutral), float("nan"), "coarse")
         clock.resume("affine")
     clock.pause()
 
@@ -961,14 +984,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     target_curvature = None
     if options.curvature_filter and not index.is_points:
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
-    placement = similarity if options.rest_placement in ("similarity", "similarity_warp") else affine
-    rest_fraction = 0.0 if placement is similarity else 1.0
-    if options.rest_placement in ("affine", "warp"):
-        if options.rest_affine_fraction is not None:
-            rest_fraction = options.rest_affine_fraction
-        elif options.rest_placement == "affine":
-            rest_fraction = adaptive_rest_fraction(similarity, affine)
-        placement = blended_placement(similarity, affine, rest_fraction, template_landmarks.mean(axis=0))
+    placement = blended_placement(similarity, affine, rest_fraction, template_landmarks.mean(axis=0))
     warped_rest = options.rest_placement in ("warp", "similarity_warp")
     coarse_rest = placement.apply(coarse_neutral)
     coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
