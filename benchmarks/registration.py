@@ -26,6 +26,7 @@ Prints one table. Rows:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -46,6 +47,56 @@ TRIMESH_CASES = ("remesh5k_A", "stretch_y_A", "remesh20k_B", "points_A")
 LANDMARK_FOLDER = ROOT / "tests" / "data" / "landmarks"
 
 
+#: vertices at least this many edge rings from the template's outer rim make the "inner face"
+#: (78% of the dense template): the rim's placement along the surface is what the p95 over every
+#: vertex measures (ADR 0003, "What limits accuracy"), the inner p95 what the expressions feel
+INNER_RINGS = 6
+
+
+@functools.lru_cache(maxsize=2)
+def _inner_vertices(level) -> np.ndarray:
+    """(n,) bool: template vertices at least INNER_RINGS edge rings from the outer rim."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    tri = np.asarray(level.triangles)
+    n = len(level.neutral)
+    i = tri[:, [0, 1, 2]].ravel()
+    j = tri[:, [1, 2, 0]].ravel()
+    graph = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    rings = dijkstra(graph, directed=False, indices=np.asarray(level.rim), unweighted=True, min_only=True)
+    return rings >= INNER_RINGS
+
+
+def _correspondence(vertices, case, template) -> dict:
+    """Correspondence summary (mean, p95, max, fractions of face size) plus "inner_p95"."""
+    from faceapp.core import metrics
+
+    errors = metrics.correspondence_errors(vertices, case.true_positions["dense"])
+    summary = metrics.error_summary(errors, case.face_size)
+    summary["inner_p95"] = float(np.percentile(errors[_inner_vertices(template.dense)], 95) / case.face_size)
+    return summary
+
+
+def _group(case) -> str:
+    """The issue's goal group of a ground-truth case: "stretched", "clouds" or "meshes"."""
+    if case.name.startswith("stretch"):
+        return "stretched"
+    return "clouds" if case.kind == "points" else "meshes"
+
+
+def print_groups(rows) -> None:
+    """Mean correspondence p95 (all vertices / inner face) of faceapp's rows per goal group."""
+    goals = {"meshes": 1.0, "clouds": 2.0, "stretched": 2.0}
+    for group, goal in goals.items():
+        corr = [r["corr"] for r in rows if r.get("group") == group and "corr" in r]
+        if corr:
+            p95 = [100 * c["p95"] for c in corr]
+            inner = [100 * c["inner_p95"] for c in corr]
+            print(f"{group:9s} ({len(corr):2d} cases): corr p95 mean {np.mean(p95):.2f} ({min(p95):.2f}-{max(p95):.2f}), "
+                  f"inner p95 mean {np.mean(inner):.2f} ({min(inner):.2f}-{max(inner):.2f}); goal p95 <= {goal:.0f}")
+
+
 def _pct(x) -> str:
     return "-" if x is None or x != x else f"{100 * x:.2f}"
 
@@ -62,12 +113,11 @@ def run_faceapp(case, template, options):
     t_index = time.perf_counter() - t0
     result = register(index, case.landmarks, template, options)
     total = time.perf_counter() - t0
-    corr = metrics.error_summary(metrics.correspondence_errors(result.dense, case.true_positions["dense"]),
-                                 case.face_size)
+    corr = _correspondence(result.dense, case, template)
     errors, covered = template_to_target(result.dense, index)
     fit = metrics.error_summary(errors[covered], case.face_size)
     t = result.timings_s
-    row = {"kind": "gt", "case": case.name, "method": "faceapp", "corr": corr, "fit": fit,
+    row = {"kind": "gt", "case": case.name, "method": "faceapp", "corr": corr, "fit": fit, "group": _group(case),
            "flipped": metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles),
            "flipped_truth": metrics.flipped_triangles(template.dense.neutral, case.true_positions["dense"],
                                                       template.dense.triangles),
@@ -101,7 +151,7 @@ def run_trimesh(case, template, result, index, method: str):
                 "t_total": time.perf_counter() - t0}
     total = time.perf_counter() - t0
     vertices = np.asarray(vertices, dtype=np.float64)
-    corr = metrics.error_summary(metrics.correspondence_errors(vertices, case.true_positions["dense"]), case.face_size)
+    corr = _correspondence(vertices, case, template)
     errors, covered = template_to_target(vertices, index)
     return {"kind": method, "case": case.name, "method": method, "corr": corr,
             "fit": metrics.error_summary(errors[covered], case.face_size),
@@ -143,7 +193,7 @@ def run_shared(template, options):
 
 
 def print_table(rows) -> None:
-    head = (f"{'kind':7s} {'case':22s} {'method':8s} {'corr mean':>9s} {'corr p95':>8s} {'fit mean':>8s} "
+    head = (f"{'kind':7s} {'case':22s} {'method':8s} {'corr mean':>9s} {'corr p95':>8s} {'inner p95':>9s} {'fit mean':>8s} "
             f"{'fit p95':>7s} {'fit max':>7s} {'flip':>4s} {'true':>4s} {'index':>6s} {'rigid':>6s} {'coarse':>6s} "
             f"{'dense':>6s} {'total':>6s}")
     print(head)
@@ -160,12 +210,13 @@ def print_table(rows) -> None:
             return f"{r[key]:6.2f}" if key in r else f"{'-':>6s}"
 
         print(f"{r['kind']:7s} {r['case']:22s} {r['method']:8s} {_pct(corr.get('mean')):>9s} "
-              f"{_pct(corr.get('p95')):>8s} {_pct(fit.get('mean')):>8s} {_pct(fit.get('p95')):>7s} "
+              f"{_pct(corr.get('p95')):>8s} {_pct(corr.get('inner_p95')):>9s} {_pct(fit.get('mean')):>8s} {_pct(fit.get('p95')):>7s} "
               f"{_pct(fit.get('max')):>7s} {r.get('flipped', '-'):>4} {r.get('flipped_truth', '-'):>4} {sec('t_index')} {sec('t_rigid')} "
               f"{sec('t_coarse')} {sec('t_dense')} {sec('t_total')}"
               + (f"  {r['status']}" if "status" in r else ""))
     print("errors in % of face size (diagonal of the 44 landmarks' bounding box); times in seconds; "
-          "flip: flipped triangles of the result, true: of the true positions (some ICT identities fold one)")
+          "flip: flipped triangles of the result, true: of the true positions (some ICT identities fold one); "
+          f"inner p95: over the template vertices at least {INNER_RINGS} edge rings from its outer rim")
 
 
 def main(argv=None) -> int:
@@ -205,6 +256,7 @@ def main(argv=None) -> int:
         shared_rows, skipped = run_shared(template, options)
         rows += shared_rows
     print_table(rows)
+    print_groups(rows)
     if not args.no_trimesh:
         print(f"trimesh runs on: {', '.join(c for c in trimesh_cases if c in names) or 'none'}")
     if skipped:
