@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from faceapp.core import metrics
-from faceapp.core.correspondence import SurfaceIndex, compatible_matches, surface_samples
+from faceapp.core.correspondence import SurfaceIndex, closest_barycentric, compatible_matches, surface_samples
 from faceapp.core.nonrigid import RegistrationOptions, RegistrationResult, register, register_iter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -40,6 +40,27 @@ def test_surface_index_is_exact_on_sparse_and_dense_meshes(subdivisions):
     assert matches.on_boundary[q[:, 2] > 0.9].all()
     assert not matches.on_boundary[(q[:, 2] < 0.0)].any()
     np.testing.assert_allclose(np.linalg.norm(matches.normals, axis=1), 1.0)
+
+
+def test_closest_points_on_triangles_match_trimesh_in_every_region_and_on_degenerate_ones():
+    rng = np.random.default_rng(3)
+    corners = rng.normal(size=(4000, 3, 3))
+    corners[:200, 2] = corners[:200, 0] + 0.5 * (corners[:200, 1] - corners[:200, 0])   # segments
+    corners[200:300, 1] = corners[200:300, 2] = corners[200:300, 0]                     # points
+    corners[300:400, 2] = corners[300:400, 1]                                           # two corners equal
+    points = corners.mean(axis=1) + rng.normal(scale=2.0, size=(4000, 3))              # all regions
+    bary = closest_barycentric(corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], points)
+    assert np.isfinite(bary).all() and (bary >= -1e-12).all()
+    np.testing.assert_allclose(bary.sum(axis=1), 1.0)
+    ours = np.einsum("mk,mkd->md", bary, corners)
+    theirs = trimesh.triangles.closest_point(corners[400:], points[400:])
+    np.testing.assert_allclose(ours[400:], theirs, atol=1e-9)
+    # degenerate triangles: the closest point of the segment / point they are
+    seg_a, seg_b = corners[:200, 0], corners[:200, 1]
+    t = np.clip(np.einsum("ij,ij->i", points[:200] - seg_a, seg_b - seg_a)
+                / np.einsum("ij,ij->i", seg_b - seg_a, seg_b - seg_a), 0, 1)
+    np.testing.assert_allclose(ours[:200], seg_a + t[:, None] * (seg_b - seg_a), atol=1e-9)
+    np.testing.assert_allclose(ours[200:300], corners[200:300, 0], atol=1e-12)
 
 
 def test_surface_samples_are_deterministic_and_cover_every_triangle():

@@ -4,7 +4,7 @@ A :class:`SurfaceIndex` is built once per target. For a mesh it samples the surf
 and deterministically (area-uniform: every triangle gets ``m * m`` samples on a regular
 barycentric grid, ``m`` growing with its area, at least its centroid) into a
 ``scipy.spatial.cKDTree``; a query takes the triangles of the ``k`` nearest samples as
-candidates and projects exactly onto them (``trimesh.triangles.closest_point``). This is exact
+candidates and projects exactly onto each distinct one (:func:`closest_barycentric`). This is exact
 on meshes of any density: a sparse 468-vertex mask gets many samples per triangle, a
 1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
 (:func:`faceapp.core.geometry.point_cloud_normals`) unless the file gives normals, and an
@@ -111,6 +111,48 @@ def _edge_keys(a: IntArray, b: IntArray, n: int) -> IntArray:
     return lo * np.int64(n) + hi
 
 
+def closest_barycentric(a, ab, ac, points) -> FloatArray:
+    """(m, 3) float: barycentric coordinates of the closest point of each triangle to its point.
+
+    a, ab, ac : (m, 3) float  a corner of each triangle and its two edges from it (b - a, c - a)
+    points    : (m, 3) float  one query point per triangle
+
+    Ericson's region tests (Real-Time Collision Detection, 5.1.5), vectorised: a vertex, an edge
+    or the interior. A degenerate triangle (a segment or a point) gets its closest corner or edge
+    point through the same tests; its interior case (zero area) falls back to the nearest corner.
+    """
+    ap = points - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = ap - ab
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = ap - ac
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total = va + vb + vc
+        v, w = vb / total, vc / total                                    # the interior
+        bary = np.stack([1.0 - v - w, v, w], axis=1)
+        # Ericson's tests in his order, the first that holds wins: applied here last to first
+        on_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        t = (d4 - d3)[on_bc] / ((d4 - d3) + (d5 - d6))[on_bc]
+        bary[on_bc] = np.stack([np.zeros_like(t), 1.0 - t, t], axis=1)
+        on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        t = d2[on_ac] / (d2 - d6)[on_ac]
+        bary[on_ac] = np.stack([1.0 - t, np.zeros_like(t), t], axis=1)
+        bary[(d6 >= 0) & (d5 <= d6)] = (0.0, 0.0, 1.0)
+        on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        t = d1[on_ab] / (d1 - d3)[on_ab]
+        bary[on_ab] = np.stack([1.0 - t, t, np.zeros_like(t)], axis=1)
+        bary[(d3 >= 0) & (d4 <= d3)] = (0.0, 1.0, 0.0)
+        bary[(d1 <= 0) & (d2 <= 0)] = (1.0, 0.0, 0.0)
+    bad = ~np.isfinite(bary).all(axis=1)
+    if bad.any():                                                        # zero-area triangles
+        corners = np.stack([a[bad], a[bad] + ab[bad], a[bad] + ac[bad]], axis=1)
+        nearest = np.argmin(np.linalg.norm(corners - points[bad][:, None], axis=2), axis=1)
+        bary[bad] = np.eye(3)[nearest]
+    return bary
+
+
 class SurfaceIndex:
     """Closest-point queries on one target surface, built once.
 
@@ -155,6 +197,10 @@ class SurfaceIndex:
             self._mark_boundary()
             points, self._sample_triangle = surface_samples(self.vertices, f, samples)
             self._tree = cKDTree(points)
+            corners = self.vertices[f]
+            self._corner_a = corners[:, 0].copy()
+            self._edge_ab = corners[:, 1] - corners[:, 0]
+            self._edge_ac = corners[:, 2] - corners[:, 0]
             if self.candidates is None:
                 self.candidates = DENSE_CANDIDATES if len(points) < 4 * len(f) else SPARSE_CANDIDATES
         self.candidates = int(self.candidates or 1)
@@ -228,24 +274,25 @@ class SurfaceIndex:
                 face_normals=self.vertex_normals[index], triangles=np.full(len(q), -1, np.int64),
                 barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
                 on_boundary=self.boundary_vertex[index], unoriented=self.normals_estimated)
-        import trimesh
-
         k = min(self.candidates, self._tree.n)
         _, sample = self._tree.query(q, k=k, workers=workers)
-        sample = np.asarray(sample).reshape(len(q), k)
-        candidate = self._sample_triangle[sample]                       # (m, k)
-        corners = self.vertices[self.triangles[candidate.ravel()]]      # (m*k, 3, 3)
-        projected = trimesh.triangles.closest_point(corners, np.repeat(q, k, axis=0)).reshape(len(q), k, 3)
-        squared = np.einsum("mkd,mkd->mk", projected - q[:, None], projected - q[:, None])
+        # the k nearest samples' triangles, each distinct one projected onto once
+        candidate = np.sort(self._sample_triangle[np.asarray(sample).reshape(len(q), k)], axis=1)   # (m, k)
+        distinct = np.ones(candidate.shape, bool)
+        distinct[:, 1:] = candidate[:, 1:] != candidate[:, :-1]
+        row, column = np.nonzero(distinct)
+        pair_triangle = candidate[row, column]
+        a, ab, ac = self._corner_a[pair_triangle], self._edge_ab[pair_triangle], self._edge_ac[pair_triangle]
+        pair_bary = closest_barycentric(a, ab, ac, q[row])
+        pair_points = a + pair_bary[:, 1:2] * ab + pair_bary[:, 2:3] * ac
+        squared = np.full(candidate.shape, np.inf)
+        squared[row, column] = np.einsum("ij,ij->i", pair_points - q[row], pair_points - q[row])
         best = np.argmin(squared, axis=1)
         rows = np.arange(len(q))
         triangle = candidate[rows, best]
-        closest = projected[rows, best]
-        tri_corners = self.vertices[self.triangles[triangle]]
-        with np.errstate(divide="ignore", invalid="ignore"):   # degenerate triangles: fixed below
-            bary = np.nan_to_num(trimesh.triangles.points_to_barycentric(tri_corners, closest))
-        bary = np.clip(bary, 0.0, 1.0)
-        bary /= np.where(bary.sum(axis=1, keepdims=True) > 0, bary.sum(axis=1, keepdims=True), 1.0)
+        pair = np.flatnonzero(distinct.ravel())                      # flat (m, k) index of every pair
+        chosen = np.searchsorted(pair, rows * k + best)
+        closest, bary = pair_points[chosen], pair_bary[chosen]
         normals = _unit(np.einsum("mk,mkd->md", bary, self.vertex_normals[self.triangles[triangle]]))
         return SurfaceMatches(
             points=closest, normals=normals, face_normals=self.face_normals[triangle], triangles=triangle,
