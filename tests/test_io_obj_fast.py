@@ -236,6 +236,7 @@ BASE = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
 IRREGULAR = {
     "continuation": BASE + "f 1 2 \\\n 3\n",
     "continued comment": "# a comment \\\n" + BASE + "f 1 2 3\n",
+    "continuation at the end": BASE + "f 1 2 3\\",
     "trailing comment on v": "v 0 0 0 # origin\nv 1 0 0\nv 1 1 0\nf 1 2 3\n",
     "trailing comment on f": BASE + "f 1 2 3 # first\n",
     "comment glued to a number": BASE + "f 1 2 3#\n",

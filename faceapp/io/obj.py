@@ -244,7 +244,7 @@ def _logical_lines(text: str):
 
 # line kinds, from a line's first three bytes
 _BLANK, _COMMENT, _OTHER, _V, _VT, _VN, _F = range(7)
-_NEWLINE, _SPACE, _HASH, _SLASH = 10, 32, 35, 47
+_NEWLINE, _SPACE, _HASH, _SLASH, _BACKSLASH = 10, 32, 35, 47, 92
 # ASCII line breaks of str.splitlines() become "\n" and spaces of str.split() " " (CRLF first
 # becomes "\n"); non-ASCII ones send the text to the careful reader
 _ASCII_BREAKS_AND_SPACES = b"\r\x0b\x0c\x1c\x1d\x1e\t\x1f"
@@ -266,10 +266,12 @@ def _parse_regular_obj(text: str) -> tuple[Mesh, list[str]] | None:
     its warnings or its error.
     """
     data = _normalized_bytes(text)
-    if data is None or b"\\\n" in data:  # a line continuation
+    if data is None:
         return None
     buf = np.frombuffer(data, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NEWLINE)
+    if np.any(buf[np.maximum(ends - 1, 0)] == _BACKSLASH):  # a line continuation
+        return None
     starts = np.concatenate([[0], ends[:-1] + 1])
     kind = _line_kinds(buf, starts)
 
