@@ -179,3 +179,44 @@ def test_other_smoothness_terms_fit_too(case, template, smoothness):
     result = register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template, options)
     error = metrics.correspondence_errors(result.coarse, case.true_positions["coarse"]) / case.face_size
     assert np.percentile(error, 95) < 0.05
+
+
+def test_a_search_radius_skips_far_points_and_keeps_near_ones_exact():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    index = SurfaceIndex(sphere.vertices, sphere.faces)
+    rng = np.random.default_rng(1)
+    directions = rng.normal(size=(500, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    near, far = directions * 1.05, directions * 3.0
+    points = np.concatenate([near, far])
+    bounded = index.closest(points, search_radius=0.5)
+    unbounded = index.closest(points)
+    np.testing.assert_allclose(bounded.distances[:500], unbounded.distances[:500], atol=1e-12)
+    np.testing.assert_array_equal(bounded.triangles[:500], unbounded.triangles[:500])
+    assert np.isinf(bounded.distances[500:]).all()
+    assert not compatible_matches(bounded, points, np.concatenate([directions, directions]),
+                                  max_distance=1.0)[500:].any()
+    cloud = SurfaceIndex(sphere.vertices)
+    assert np.isinf(cloud.closest(far, search_radius=0.5).distances).all()
+
+
+def test_the_head_level_holds_the_rim_where_the_face_alone_extrapolates(template):
+    """The coarse stage on the template's head level (ears, jaw, skull): the observer sees the
+    face's coarse vertices, and the rim's correspondence is far better than the face mask's."""
+    assert template.head is not None and template.head_to_coarse.shape == (template.coarse.n_vertices,
+                                                                            template.head.n_vertices)
+    case = ground_truth.make_case("remesh20k_B", template)
+    index = SurfaceIndex.from_mesh(case.mesh)
+    steps = []
+    generator = register_iter(index, case.landmarks, template, RegistrationOptions())
+    try:
+        while True:
+            steps.append(next(generator))
+    except StopIteration as done:
+        head = done.value
+    assert {len(s.vertices) for s in steps if s.level == "coarse"} == {template.coarse.n_vertices}
+    face = register(index, case.landmarks, template, RegistrationOptions(coarse_extent="face"))
+    p95 = {name: np.percentile(metrics.correspondence_errors(r.dense, case.true_positions["dense"]), 95)
+           / case.face_size for name, r in (("head", head), ("face", face))}
+    assert p95["head"] < 0.6 * p95["face"]
+    assert metrics.flipped_triangles(template.dense.neutral, head.dense, template.dense.triangles) == 0

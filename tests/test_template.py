@@ -299,6 +299,13 @@ def test_missing_or_broken_resources_raise_template_error(tmp_path):
     (folder / "template.npz").write_bytes((folder / "template.npz").read_bytes()[:1000])
     with pytest.raises(TemplateError, match="unreadable"):
         load_template(folder)
+    folder = copy_resources(tmp_path / "h")
+    (folder / "head.npz").write_bytes((folder / "head.npz").read_bytes()[:1000])
+    with pytest.raises(TemplateError, match="head.npz"):
+        load_template(folder)
+    folder = copy_resources(tmp_path / "i")
+    (folder / "head.npz").unlink()                  # optional: the registration then fits the face alone
+    assert load_template(folder).head is None
     folder = copy_resources(tmp_path / "b")
     (folder / "landmarks.json").unlink()
     with pytest.raises(TemplateError, match="missing"):

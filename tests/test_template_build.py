@@ -84,3 +84,18 @@ def test_loop_ordering_helpers_on_a_small_mesh():
     assert area < 0
     upper, lower = build_template.loop_sides(vertices + np.array([[0.01 * k, 0.0, 0.0] for k in range(16)]), inner)
     assert vertices[upper[1:-1], 1].mean() >= vertices[lower[1:-1], 1].mean()
+
+
+def test_head_rebuild_matches_the_committed_head_level():
+    from faceapp.tools import build_head
+
+    built = build_head.build(DATA)
+    with np.load(COMMITTED / build_head.HEAD_FILE) as committed:
+        assert set(built) == set(committed.files)
+        for name in committed.files:
+            a, b = np.asarray(built[name]), committed[name]
+            assert a.shape == b.shape, name
+            assert np.allclose(a, b, rtol=1e-9, atol=1e-12) if np.issubdtype(b.dtype, np.floating) \
+                else np.array_equal(a, b), name
+    loops = {name: built[name] for name in built if name == "rim" or name.startswith("opening_")}
+    assert len(loops["rim"]) > max(len(v) for k, v in loops.items() if k != "rim")   # the neck cut

@@ -259,27 +259,40 @@ class SurfaceIndex:
         return np.linalg.norm(offset, axis=1) > CLOUD_BOUNDARY_OFFSET * np.where(spread > 0, spread, np.inf)
 
     # ------------------------------------------------------------------ queries
-    def closest(self, points, workers: int = 1) -> SurfaceMatches:
+    def closest(self, points, workers: int = 1, search_radius: float | None = None) -> SurfaceMatches:
         """The closest target point of every query point.
 
-        points  : (m, 3) float
-        workers : threads for the tree query (-1: all cores)
+        points        : (m, 3) float
+        workers       : threads for the tree query (-1: all cores)
+        search_radius : only look this far (target units): a point with no surface sample that
+                        close gets distance inf (its other fields are placeholders). A caller
+                        that rejects matches beyond some distance passes a radius a little
+                        larger than it: far points then cost little to query
         """
         q = as_finite_points(points, "query points")
+        bound = np.inf if search_radius is None else float(search_radius)
         if self.is_points:
-            distance, index = self._tree.query(q, k=1, workers=workers)
+            distance, index = self._tree.query(q, k=1, workers=workers, distance_upper_bound=bound)
             index = np.asarray(index, dtype=np.int64)
+            missing = index >= len(self.vertices)
+            index[missing] = 0
             return SurfaceMatches(
                 points=self.vertices[index], normals=self.vertex_normals[index],
                 face_normals=self.vertex_normals[index], triangles=np.full(len(q), -1, np.int64),
                 barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
                 on_boundary=self.boundary_vertex[index], unoriented=self.normals_estimated)
         k = min(self.candidates, self._tree.n)
-        _, sample = self._tree.query(q, k=k, workers=workers)
+        _, sample = self._tree.query(q, k=k, workers=workers, distance_upper_bound=bound)
+        sample = np.asarray(sample).reshape(len(q), k)
+        found = sample < self._tree.n                                   # False: no sample within the radius
         # the k nearest samples' triangles, each distinct one projected onto once
-        candidate = np.sort(self._sample_triangle[np.asarray(sample).reshape(len(q), k)], axis=1)   # (m, k)
-        distinct = np.ones(candidate.shape, bool)
-        distinct[:, 1:] = candidate[:, 1:] != candidate[:, :-1]
+        candidate = np.where(found, self._sample_triangle[np.minimum(sample, self._tree.n - 1)], -1)
+        candidate = np.sort(candidate, axis=1)                          # (m, k), missing (-1) first
+        distinct = candidate >= 0
+        distinct[:, 1:] &= candidate[:, 1:] != candidate[:, :-1]
+        none = ~distinct.any(axis=1)
+        distinct[none, -1] = True                                       # a placeholder pair (triangle 0)
+        candidate[none, -1] = 0
         row, column = np.nonzero(distinct)
         pair_triangle = candidate[row, column]
         a, ab, ac = self._corner_a[pair_triangle], self._edge_ab[pair_triangle], self._edge_ac[pair_triangle]
@@ -294,10 +307,11 @@ class SurfaceIndex:
         chosen = np.searchsorted(pair, rows * k + best)
         closest, bary = pair_points[chosen], pair_bary[chosen]
         normals = _unit(np.einsum("mk,mkd->md", bary, self.vertex_normals[self.triangles[triangle]]))
+        distances = np.sqrt(squared[rows, best])
+        distances[none] = np.inf
         return SurfaceMatches(
             points=closest, normals=normals, face_normals=self.face_normals[triangle], triangles=triangle,
-            barycentric=bary, distances=np.sqrt(squared[rows, best]),
-            on_boundary=self._on_boundary(triangle, bary))
+            barycentric=bary, distances=distances, on_boundary=self._on_boundary(triangle, bary))
 
     def _on_boundary(self, triangle: IntArray, bary: FloatArray, tolerance: float = 1e-6) -> BoolArray:
         """Whether barycentric positions lie on a boundary edge or boundary vertex of their triangle."""

@@ -52,6 +52,9 @@ FIT_LANDMARK_WEIGHT = 1.0
 #: The fit follows the detector's landmarks with stiff steps, and the affine rest keeps the
 #: proportions they give; every constant here was measured with it
 FIT_REST_AFFINE_FRACTION = 1.0
+#: the fit's coarse stage: the face mask (``RegistrationOptions.coarse_extent``), as every
+#: constant here was measured with
+FIT_COARSE_EXTENT = "face"
 #: the geometric start: face size (diagonal of the 44 landmarks' bounding box) per head width
 #: at the nose-tip height (1-99 percentile extent across the symmetry plane, in a slab of 6% of
 #: the object's size). Measured 0.76-0.97 on 7 shared heads and busts, 0.81-1.13 on ICT faces
@@ -127,7 +130,8 @@ def fit_options(landmark_weight: float = FIT_LANDMARK_WEIGHT, base=None):
     # surface pairs carry the rigid and affine stages when there are no landmarks to trust
     share = base.landmark_share if landmark_weight > 0 else 1e-4
     rest = base.rest_affine_fraction if base.rest_affine_fraction is not None else FIT_REST_AFFINE_FRACTION
-    return replace(base, coarse_schedule=schedule, dense=False, landmark_share=share, rest_affine_fraction=rest)
+    return replace(base, coarse_schedule=schedule, dense=False, landmark_share=share, rest_affine_fraction=rest,
+                   coarse_extent=FIT_COARSE_EXTENT)
 
 
 # ---------------------------------------------------------------------------- geometry

@@ -35,7 +35,7 @@ or stop iterating) and returns a :class:`RegistrationResult` (``StopIteration.va
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,6 +45,10 @@ from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affi
                                 similarity_from_points)
 from faceapp.core.types import FloatArray, as_finite_points
 
+COARSE_EXTENTS = ("head", "face")
+#: closest-point queries look this many times the match distance limit far (farther matches are
+#: rejected anyway; a head template's scalp over a bust's headdress then costs little to query)
+SEARCH_RADIUS = 2.0
 SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length", "none")
 TRIANGLE_PAIRS = ("edge", "vertex")
 STAGES = ("rigid", "affine", "coarse", "dense")
@@ -137,6 +141,14 @@ class RegistrationOptions:
                          ones; "warp" keeps 1). Measured on the 14 ground-truth cases (mean p95,
                          meshes / clouds / stretched): affine 2.73 / 3.04 / 3.72 -> adaptive
                          2.16 / 2.21 / 3.80; fixed 0.25 / 0.5 trade stretched faces for others
+    coarse_extent      : what the coarse stage fits: "head" (default; the template's head level, the
+                         ICT face + head and neck, when the template has one: the face mask's rim
+                         then lies inside the fitted surface, held by the ears, jaw line and skull,
+                         and the face is read off it) or "face" (the coarse face mask alone).
+                         Measured (benchmarks/registration.py, correspondence p95 over 14 cases):
+                         see ADR 0003 round 4
+    head_steps         : with the head: how many of the coarse schedule's first steps fit it (None:
+                         all); the rest fit the face level alone, from the face read off the head
     stretched_affine_regularization : when the adaptive rest goes toward the affine (fraction > 0),
                          the affine is refitted with this weaker pull toward the similarity
                          (None: not refitted). The stronger ``affine_regularization`` keeps the
@@ -213,6 +225,8 @@ class RegistrationOptions:
     landmark_warp: float = 20.0
     rest_affine_fraction: float | None = None
     stretched_affine_regularization: float | None = 0.03
+    coarse_extent: str = "head"
+    head_steps: int | None = 4
     workers: int = 1
 
     def __post_init__(self):
@@ -242,6 +256,8 @@ class RegistrationOptions:
             raise ValueError("landmark_warp must be non-negative")
         if self.rest_affine_fraction is not None and not 0 <= self.rest_affine_fraction <= 1:
             raise ValueError("rest_affine_fraction must be None (adaptive) or in [0, 1]")
+        if self.coarse_extent not in COARSE_EXTENTS:
+            raise ValueError(f"coarse_extent must be one of {COARSE_EXTENTS}, got {self.coarse_extent!r}")
         if self.stretched_affine_regularization is not None and self.stretched_affine_regularization < 0:
             raise ValueError("stretched_affine_regularization must be None or non-negative")
         if not 0 <= self.landmark_release <= 1:
@@ -801,7 +817,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
         base = (b * fit.smooth + c * landmark_gram + m * fit.membrane).tocsr()
         for _ in range(step.max_iterations):
             normals = vertex_normals(x, fit.triangles)
-            matches = index.closest(x, options.workers)
+            matches = index.closest(x, options.workers, search_radius=SEARCH_RADIUS * max_distance)
             keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
             if options.curvature_filter and target_curvature is not None:
                 keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
@@ -896,6 +912,23 @@ def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio
 
 
 # ---------------------------------------------------------------------- the whole registration
+def _carry(matrix, rest: FloatArray, fitted: FloatArray, fitted_rest: FloatArray) -> FloatArray:
+    """(m, 3) float: ``rest`` (m, 3) moved by a fitted level's displacement carried by ``matrix``
+    ((m, n) sparse: the upsampling stencil, or the head -> face embedding)."""
+    return rest + matrix @ (fitted - fitted_rest)
+
+
+def _carried(steps, matrix, rest, fitted_rest, level_name: str):
+    """Re-yield a level fit's steps with its vertices carried to another level (:func:`_carry`),
+    so that observers see the face template while the head is fitted; returns the fit's result."""
+    while True:
+        try:
+            step = next(steps)
+        except StopIteration as done:
+            return done.value
+        yield replace(step, vertices=_carry(matrix, rest, step.vertices, fitted_rest), level=level_name)
+
+
 def register_iter(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None, *,
                   landmark_weights=None):
     """Fit the template to a target, yielding a :class:`RegistrationStep` per iteration.
@@ -986,9 +1019,13 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         target_curvature = gaussian_curvature(index.vertices, index.triangles)
     placement = blended_placement(similarity, affine, rest_fraction, template_landmarks.mean(axis=0))
     warped_rest = options.rest_placement in ("warp", "similarity_warp")
-    coarse_rest = placement.apply(coarse_neutral)
-    coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
-    x_start = coarse_rest.copy()
+    # the coarse stage fits the head level when there is one (the face read off it), else the face
+    use_head = options.coarse_extent == "head" and getattr(template, "head", None) is not None
+    level = template.head if use_head else coarse
+    level_neutral = np.asarray(level.neutral, dtype=np.float64)
+    level_rest = placement.apply(level_neutral)
+    coarse_fit = _LevelFit(level, level_rest, options, similarity.apply(level_neutral), landmark_weights)
+    x_start = level_rest.copy()
     # the warp trusts the landmarks as the schedule's last (most detailed) coarse step does, and
     # only those of full weight (placed or confirmed, not proposals still to be checked); no warp
     # without a smoothness term (nothing would extend the landmarks' displacement)
@@ -998,19 +1035,41 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     if warp_weight > 0 and coarse_fit.parts and (trusted is None or trusted.any()):
         x_start = landmark_warp(coarse_fit, landmarks, warp_weight, trusted)
     if warped_rest:
-        coarse_rest = x_start.copy()
-        coarse_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
-    x_coarse, iterations["coarse"], residual = yield from _fit_level_without_folds(
-        coarse_fit, x_start, index, landmarks, options.coarse_schedule, "coarse", options, face_size,
-        clock, target_curvature)
+        level_rest = x_start.copy()
+        coarse_fit = _LevelFit(level, level_rest, options, similarity.apply(level_neutral), landmark_weights)
+    head_steps = len(options.coarse_schedule) if not use_head or options.head_steps is None else options.head_steps
+    # folds are repaired on the level fitted last (a head followed by face steps needs none)
+    level_options = options if head_steps == len(options.coarse_schedule) else replace(options, fold_repairs=0)
+    steps = _fit_level_without_folds(coarse_fit, x_start, index, landmarks, options.coarse_schedule[:head_steps],
+                                     "coarse", level_options, face_size, clock, target_curvature)
+    if use_head:
+        # the face level's rest: the placement, plus a warp's displacement carried from the head
+        coarse_rest = _carry(template.head_to_coarse, placement.apply(coarse_neutral), level_rest,
+                             placement.apply(level_neutral))
+        steps = _carried(steps, template.head_to_coarse, coarse_rest, level_rest, "coarse")
+    x_level, iterations["coarse"], residual = yield from steps
+    to_dense = template.upsample
+    if use_head:
+        x_coarse = _carry(template.head_to_coarse, coarse_rest, x_level, level_rest)
+        if head_steps < len(options.coarse_schedule):       # the detailed steps on the face alone
+            face_fit = _LevelFit(coarse, coarse_rest, options, similarity.apply(coarse_neutral), landmark_weights)
+            x_coarse, used, residual = yield from _fit_level_without_folds(
+                face_fit, x_coarse, index, landmarks, options.coarse_schedule[head_steps:], "coarse", options,
+                face_size, clock, target_curvature)
+            iterations["coarse"] += used
+            x_level, level_rest, level_neutral = x_coarse, coarse_rest, coarse_neutral
+        else:
+            to_dense = template.head_to_dense
+    else:
+        x_coarse = x_level
     clock.pause()
 
     # dense
     clock.start("dense")
     dense_rest = placement.apply(np.asarray(dense.neutral, dtype=np.float64))
     if warped_rest:
-        dense_rest = dense_rest + template.upsample @ (coarse_rest - placement.apply(coarse_neutral))
-    x_dense = dense_rest + template.upsample @ (x_coarse - coarse_rest)
+        dense_rest = dense_rest + to_dense @ (level_rest - placement.apply(level_neutral))
+    x_dense = _carry(to_dense, dense_rest, x_level, level_rest)
     if options.dense and options.dense_schedule:
         dense_fit = _LevelFit(dense, dense_rest, options,
                               similarity.apply(np.asarray(dense.neutral, dtype=np.float64)), landmark_weights)

@@ -356,7 +356,7 @@ def _surface_pairs(points, normals, index, transform, max_distance, max_angle_de
     moved = transform.apply(points)
     moved_normals = (transform.apply_normals(normals) if isinstance(transform, Affine)
                      else transform.apply_vectors(normals))
-    matches = index.closest(moved)
+    matches = index.closest(moved, search_radius=2.0 * max_distance)
     keep = compatible_matches(matches, moved, moved_normals, max_distance, max_angle_degrees)
     return np.flatnonzero(keep), matches
 

@@ -35,6 +35,7 @@ import numpy as np
 from faceapp.errors import TemplateError
 
 LEVEL_NAMES = ("coarse", "dense")
+HEAD_FILE = "head.npz"
 OPENING_NAMES = ("mouth", "eye_L", "eye_R")
 SIDE_NAMES = tuple(f"{o}_{s}" for o in OPENING_NAMES for s in ("upper", "lower"))
 N_LANDMARKS = 44
@@ -182,6 +183,10 @@ class Template:
     aus                   : every AU entry
     ict_region_triangles  : (t, 3) int64 the ICT narrow-face triangulation the embeddings index
     units                 : the length unit of the template's positions and deviations ("cm")
+    head                  : the ICT face + head-and-neck decimated (``faceapp.tools.build_head``): the
+                            registration's coarse stage fits it (no shapes, no ICT embedding), or None
+    head_to_coarse, head_to_dense : (n_coarse, n_head), (n_dense, n_head) csr_matrix carrying a
+                            head displacement to the levels (barycentric in the closest head triangle)
     """
 
     coarse: TemplateLevel
@@ -195,6 +200,9 @@ class Template:
     landmark_regions: tuple[str, ...] = ()
     folder: Path | None = None
     units: str = "cm"
+    head: TemplateLevel | None = None
+    head_to_coarse: object = None
+    head_to_dense: object = None
 
     @property
     def shape_names(self) -> tuple[str, ...]:
@@ -278,17 +286,8 @@ def _read_json(path: Path) -> dict:
         raise TemplateError(f"template resource unreadable: {path}: {error}") from None
 
 
-def _read_template(folder: Path) -> Template:
-    from scipy.sparse import csr_matrix
-
-    if not folder.is_dir():
-        raise TemplateError(f"template resources not found: {folder} (run python -m faceapp.tools.build_template)")
-    meta = _read_json(folder / "template.json")
-    landmarks = _read_json(folder / "landmarks.json")
-    aus_doc = _read_json(folder / "aus.json")
-    if meta.get("format") != "faceapp-template" or meta.get("version") != FORMAT_VERSION:
-        raise TemplateError(f"{folder / 'template.json'}: not a version {FORMAT_VERSION} faceapp template")
-    path = folder / "template.npz"
+def _npz_reader(path: Path):
+    """``get(name) -> array`` over an .npz resource (TemplateError when missing or unreadable)."""
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
@@ -302,6 +301,48 @@ def _read_template(folder: Path) -> Template:
             raise TemplateError(f"{path}: array {name!r} missing")
         return arrays[name]
 
+    return get
+
+
+def _sparse(get, prefix: str, path: Path):
+    """The csr_matrix stored as ``<prefix>_data/_indices/_indptr/_shape``."""
+    from scipy.sparse import csr_matrix
+
+    shape = tuple(int(x) for x in get(f"{prefix}_shape"))
+    try:
+        return csr_matrix((get(f"{prefix}_data"), get(f"{prefix}_indices"), get(f"{prefix}_indptr")), shape=shape)
+    except ValueError as error:
+        raise TemplateError(f"{path}: bad {prefix} matrix ({error})") from None
+
+
+def _read_head(path: Path, shape_names, region) -> dict:
+    """The head level of ``head.npz`` (``faceapp.tools.build_head``): {"head", "head_to_coarse",
+    "head_to_dense"} for :class:`Template`."""
+    get = _npz_reader(path)
+    neutral = _readonly(get("neutral").astype(np.float64))
+    n = len(neutral)
+    head = TemplateLevel(
+        name="head", neutral=neutral, triangles=_readonly(get("triangles").astype(np.int64)),
+        shape_names=(), deviations=_readonly(np.zeros((0, n, 3), np.float32)),
+        rim=_readonly(get("rim").astype(np.int64)),
+        openings={o: _readonly(get(f"opening_{o}").astype(np.int64)) for o in OPENING_NAMES}, opening_sides={},
+        landmark_triangles=_readonly(get("landmark_triangles").astype(np.int64)),
+        landmark_barycentric=_readonly(get("landmark_barycentric").astype(np.float64)),
+        ict_triangles=_readonly(np.zeros(n, np.int64)), ict_barycentric=_readonly(np.tile([1.0, 0.0, 0.0], (n, 1))),
+        ict_region_triangles=region)
+    return {"head": head, "head_to_coarse": _sparse(get, "to_coarse", path),
+            "head_to_dense": _sparse(get, "to_dense", path)}
+
+
+def _read_template(folder: Path) -> Template:
+    if not folder.is_dir():
+        raise TemplateError(f"template resources not found: {folder} (run python -m faceapp.tools.build_template)")
+    meta = _read_json(folder / "template.json")
+    landmarks = _read_json(folder / "landmarks.json")
+    aus_doc = _read_json(folder / "aus.json")
+    if meta.get("format") != "faceapp-template" or meta.get("version") != FORMAT_VERSION:
+        raise TemplateError(f"{folder / 'template.json'}: not a version {FORMAT_VERSION} faceapp template")
+    get = _npz_reader(folder / "template.npz")
     try:
         shape_names = tuple(str(s) for s in meta["shape_names"])
         landmark_list = landmarks["landmarks"]
@@ -335,15 +376,12 @@ def _read_template(folder: Path) -> Template:
             ict_barycentric=_readonly(get(p + "ict_barycentric").astype(np.float64)),
             ict_region_triangles=region,
         )
-    shape = tuple(int(x) for x in get("upsample_shape"))
-    try:
-        upsample = csr_matrix((get("upsample_data"), get("upsample_indices"), get("upsample_indptr")), shape=shape)
-    except ValueError as error:
-        raise TemplateError(f"{path}: bad upsample matrix ({error})") from None
+    upsample = _sparse(get, "upsample", folder / "template.npz")
+    head = _read_head(folder / HEAD_FILE, shape_names, region) if (folder / HEAD_FILE).exists() else {}
     template = Template(coarse=levels["coarse"], dense=levels["dense"], upsample=upsample, landmark_names=names,
                         landmark_ict_vertices=_readonly(ict_vertices), aus=aus, ict_region_triangles=region,
                         landmark_multi_pie=multi_pie, landmark_regions=regions, folder=folder,
-                        units=str(meta.get("source", {}).get("units", "cm")))
+                        units=str(meta.get("source", {}).get("units", "cm")), **head)
     problem = template_problem(template)
     if problem:
         raise TemplateError(f"{folder}: inconsistent template: {problem}")
@@ -390,6 +428,19 @@ def template_problem(template: Template) -> str | None:
                 return f"{tag}: barycentric coordinates must be non-negative and sum to 1"
     if template.upsample.shape != (template.dense.n_vertices, template.coarse.n_vertices):
         return f"upsample must be ({template.dense.n_vertices}, {template.coarse.n_vertices}), got {template.upsample.shape}"
+    if template.head is not None:
+        head = template.head
+        if head.neutral.ndim != 2 or head.neutral.shape[1] != 3 or not np.isfinite(head.neutral).all():
+            return "head: neutral must be finite (n, 3)"
+        if head.triangles.ndim != 2 or head.triangles.shape[1] != 3 or head.triangles.min() < 0 \
+                or head.triangles.max() >= head.n_vertices:
+            return "head: triangles must be (t, 3) indices of its vertices"
+        if head.landmark_triangles.shape != (N_LANDMARKS,) or head.landmark_triangles.max() >= len(head.triangles):
+            return "head: landmark embedding must be (44,) triangles of the head"
+        for name, matrix, level in (("head_to_coarse", template.head_to_coarse, template.coarse),
+                                    ("head_to_dense", template.head_to_dense, template.dense)):
+            if matrix is None or matrix.shape != (level.n_vertices, head.n_vertices):
+                return f"{name} must be ({level.n_vertices}, {head.n_vertices})"
     keys = [a.key for a in template.aus]
     if len(set(keys)) != len(keys):
         return "AU keys are not unique"

@@ -1336,6 +1336,10 @@ derived from the ICT Face Model Light; its MIT notice is `LICENSE-ICT-FaceKit.tx
 - `landmarks.json`: the 44 landmarks (name, Multi-PIE index, ICT vertex, position).
 - `aus.json`: the AU table (FACS number and name, side, ICT shapes and weights, ARKit names).
 - `neutral_coarse.obj`, `neutral_dense.obj`: the two neutral meshes.
+- `head.npz` (built by `python -m faceapp.tools.build_head`): the ICT face + head-and-neck part
+  decimated to about 3,000 vertices, with its neck cut and opening loops, the landmarks'
+  embedding and the matrices carrying its displacement to both levels: the registration's
+  coarse stage fits it, so that the ears, jaw line and skull hold the face mask's rim.
 
 AU6 has two sources: `cheekSquint_L/R` (the ICT README's mapping, entries `AU6`, `AU6L`,
 `AU6R`) and `cheekRaiser_L/R` (entries `AU6-raiser`, `AU6L-raiser`, `AU6R-raiser`). Measured on
