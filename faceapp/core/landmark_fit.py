@@ -53,7 +53,9 @@ FIT_LANDMARK_WEIGHT = 1.0
 #: proportions they give; every constant here was measured with it
 FIT_REST_AFFINE_FRACTION = 1.0
 #: the fit's coarse stage: the face mask (``RegistrationOptions.coarse_extent``), as every
-#: constant here was measured with
+#: constant here was measured with. The head level measured mixed (benchmarks/landmarks.py,
+#: median landmark error %): face C's cases 0.96-0.99 -> 0.76, face B's 0.39-0.40 -> 0.58-0.60,
+#: demosthenes 2.20 -> 2.04, walt-head 1.37 -> 1.18, male-head 1.37 -> 1.72, brucewick 3.3 -> 4.2
 FIT_COARSE_EXTENT = "face"
 #: the geometric start: face size (diagonal of the 44 landmarks' bounding box) per head width
 #: at the nose-tip height (1-99 percentile extent across the symmetry plane, in a slab of 6% of

@@ -1,7 +1,10 @@
 """Non-rigid registration of the template to a target: rigid start, then coarse-to-fine fitting.
 
 SPEC section 1. The template (coarse ~1,200 vertices, then dense ~4,700) is deformed toward
-the target by minimising, for the vertex positions ``x`` (n, 3),
+the target; the coarse stage's stiff steps fit the template's head level (the face + head and
+neck, ~1,500 vertices: the ears, jaw line and skull then place the face mask's rim, ADR 0003
+round 4) and the face coarse level is read off it for the detailed steps. Each level minimises,
+for the vertex positions ``x`` (n, 3),
 
     E = a * E_c + b * E_s + c * E_m
 
