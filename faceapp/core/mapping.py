@@ -172,46 +172,23 @@ def _barycentric(corners: FloatArray, points: FloatArray) -> FloatArray:
     return np.where(total > 0, bary / np.where(total > 0, total, 1.0), 1.0 / 3.0)
 
 
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
 def closest_points_on_triangles(points, corners) -> tuple[FloatArray, FloatArray]:
-    """Closest point of every point on its triangle, and the squared distance.
+    """Closest point of every point on its triangle, and the squared distance
+    (:func:`faceapp.core.correspondence.closest_barycentric` over many point-triangle pairs).
 
-    The plane projection when it falls inside, else the nearest of the three edge segments;
-    vectorised over coordinates for many point-triangle pairs (trimesh's general routine is
-    several times slower on the hundreds of thousands of pairs a mapping needs).
     points  : (..., 3) float
     corners : (..., 3, 3) float triangle corners
     returns : ((..., 3) float closest points, (...) float squared distances)
     """
-    p = np.moveaxis(np.asarray(points, dtype=np.float64), -1, 0)                  # (3, ...)
-    a, b, c = (np.moveaxis(corners[..., k, :], -1, 0) for k in range(3))
-    ab, ac, ap = b - a, c - a, p - a
-    d00, d01, d11 = _dot(ab, ab), _dot(ab, ac), _dot(ac, ac)
-    d20, d21 = _dot(ap, ab), _dot(ap, ac)
-    denom = d00 * d11 - d01 * d01
-    denom = np.where(np.abs(denom) > 0, denom, 1.0)
-    v = (d11 * d20 - d01 * d21) / denom
-    w = (d00 * d21 - d01 * d20) / denom
-    inside = (v >= 0) & (w >= 0) & (v + w <= 1)
-    best = a + v * ab + w * ac
-    diff = best - p
-    best_sq = np.where(inside, _dot(diff, diff), np.inf)
-    outside = ~inside
-    if outside.any():
-        for start, end in ((a, b), (b, c), (c, a)):
-            edge = end - start
-            length = _dot(edge, edge)
-            t = np.clip(_dot(p - start, edge) / np.where(length > 0, length, 1.0), 0.0, 1.0)
-            on_edge = start + t * edge
-            diff = on_edge - p
-            sq = _dot(diff, diff)
-            better = outside & (sq < best_sq)
-            best = np.where(better, on_edge, best)
-            best_sq = np.where(better, sq, best_sq)
-    return np.moveaxis(best, 0, -1), best_sq
+    from faceapp.core.correspondence import closest_barycentric
+
+    p = np.asarray(points, dtype=np.float64)
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
+    flat = p.reshape(-1, 3)
+    bary = closest_barycentric(c[:, 0], c[:, 1] - c[:, 0], c[:, 2] - c[:, 0], flat)
+    best = np.einsum("mk,mkd->md", bary, c)
+    squared = np.einsum("md,md->m", best - flat, best - flat)
+    return best.reshape(p.shape), squared.reshape(p.shape[:-1])
 
 
 @dataclass

@@ -151,7 +151,15 @@ class RegistrationOptions:
                          Measured (benchmarks/registration.py, correspondence p95 over 14 cases):
                          see ADR 0003 round 4
     head_steps         : with the head: how many of the coarse schedule's first steps fit it (None:
-                         all); the rest fit the face level alone, from the face read off the head
+                         all); the rest fit the face level alone, from the face read off the head.
+                         3 (stiffness 1000, 300, 100): 4 measured 10% better on ground truth but
+                         moved the demo bust's lip line by a vertex row (ADR 0003 round 4)
+    head_max_distance  : the head's longest accepted match (fraction of the face size; the face
+                         levels keep ``max_distance``). Measured 0.05 / 0.08 / 0.12 for every level:
+                         ground truth better (scale100_D_zup p95 2.06 / 1.42 / 1.53%, the stretched
+                         cloud 4.31 / 2.94 / 2.28%), shared targets' fit worse (suzanne 0.33 / 0.42 /
+                         0.54%); for the head alone 0.12: the same ground-truth gain, shared fits
+                         within 0.015 of 0.05 (suzanne 0.39, brucewick 0.23, nefertiti 0.21%)
     stretched_affine_regularization : when the adaptive rest goes toward the affine (fraction > 0),
                          the affine is refitted with this weaker pull toward the similarity
                          (None: not refitted). The stronger ``affine_regularization`` keeps the
@@ -229,7 +237,8 @@ class RegistrationOptions:
     rest_affine_fraction: float | None = None
     stretched_affine_regularization: float | None = 0.03
     coarse_extent: str = "head"
-    head_steps: int | None = 4
+    head_steps: int | None = 3
+    head_max_distance: float = 0.12
     workers: int = 1
 
     def __post_init__(self):
@@ -1041,8 +1050,13 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         level_rest = x_start.copy()
         coarse_fit = _LevelFit(level, level_rest, options, similarity.apply(level_neutral), landmark_weights)
     head_steps = len(options.coarse_schedule) if not use_head or options.head_steps is None else options.head_steps
-    # folds are repaired on the level fitted last (a head followed by face steps needs none)
-    level_options = options if head_steps == len(options.coarse_schedule) else replace(options, fold_repairs=0)
+    # folds are repaired on the level fitted last (a head followed by face steps needs none); the
+    # head reaches farther for its matches (its ears, neck and skull start farther off the target)
+    level_options = options
+    if use_head:
+        level_options = replace(options, max_distance=max(options.max_distance, options.head_max_distance))
+        if head_steps < len(options.coarse_schedule):
+            level_options = replace(level_options, fold_repairs=0)
     steps = _fit_level_without_folds(coarse_fit, x_start, index, landmarks, options.coarse_schedule[:head_steps],
                                      "coarse", level_options, face_size, clock, target_curvature)
     if use_head:
