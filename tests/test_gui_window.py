@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QMimeData, QPointF, Qt, QThreadPool, QTimer, QUrl
 from PySide6.QtGui import QDragEnterEvent, QDropEvent, QImage
-from PySide6.QtWidgets import QApplication
+from PySide6.QtWidgets import QApplication, QMessageBox
 
 from faceapp.gui import main_window as main_window_module
 from faceapp.gui.main_window import STEPS, MainWindow
@@ -292,3 +292,17 @@ def test_the_viewport_is_interactive_even_after_off_screen_rendering(qtbot, monk
     assert win.viewport.iren is not None
     assert foreground_fraction(viewport_image(win)) > 0.05
     win.close()
+
+
+def test_the_fit_parameters_choose_the_head_or_the_face_mask(window, qtbot):
+    """The fit panel's head check box is the registration's coarse extent, both ways."""
+    panel = window.fit_panel
+    assert window.project.options.coarse_extent == "head" and panel.head_check.isChecked()
+    qtbot.mouseClick(panel.head_check, Qt.MouseButton.LeftButton)
+    assert window.project.options.coarse_extent == "face" and not panel.head_check.isChecked()
+    qtbot.mouseClick(panel.head_check, Qt.MouseButton.LeftButton)
+    assert window.project.options.coarse_extent == "head"
+    assert window.project.dirty                         # an options change is a change to save
+    with DialogAnswer(QMessageBox.StandardButton.Discard) as answers:
+        window.close()
+    assert answers.texts and "unsaved changes" in answers.texts[0]

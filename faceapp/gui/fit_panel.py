@@ -166,6 +166,11 @@ class FitPanel(QWidget):
         self.dense_check = QCheckBox("Fit the dense level after the coarse one")
         self.dense_check.toggled.connect(self._from_widgets)
         form.addRow(self.dense_check)
+        self.head_check = QCheckBox("Fit the whole head first (ears, jaw line and skull place the face's rim)")
+        self.head_check.setToolTip("The coarse stage's stiff steps fit the template's head level, then the face "
+                                   "alone; off: the face mask only (e.g. for a face-only scan)")
+        self.head_check.toggled.connect(self._from_widgets)
+        form.addRow(self.head_check)
         self.smoothness = QComboBox()
         from faceapp.core.nonrigid import SMOOTHNESS_TERMS
 
@@ -243,6 +248,7 @@ class FitPanel(QWidget):
         self._loading = True
         try:
             self.dense_check.setChecked(options.dense)
+            self.head_check.setChecked(options.coarse_extent == "head")
             self.smoothness.setCurrentText(options.smoothness)
             self.coarse_table.set_schedule(options.coarse_schedule)
             self.dense_table.set_schedule(options.dense_schedule)
@@ -254,7 +260,8 @@ class FitPanel(QWidget):
     def _from_widgets(self, *_args) -> None:
         if self._loading:
             return
-        values = {"dense": self.dense_check.isChecked(), "smoothness": self.smoothness.currentText()}
+        values = {"dense": self.dense_check.isChecked(), "smoothness": self.smoothness.currentText(),
+                  "coarse_extent": "head" if self.head_check.isChecked() else "face"}
         try:
             values["coarse_schedule"] = self.coarse_table.schedule()
             values["dense_schedule"] = self.dense_table.schedule()
