@@ -219,4 +219,22 @@ def test_the_head_level_holds_the_rim_where_the_face_alone_extrapolates(template
     p95 = {name: np.percentile(metrics.correspondence_errors(r.dense, case.true_positions["dense"]), 95)
            / case.face_size for name, r in (("head", head), ("face", face))}
     assert p95["head"] < 0.6 * p95["face"]
+    assert head.head_fitted and head.head_coverage > 0.5 and not face.head_fitted
     assert metrics.flipped_triangles(template.dense.neutral, head.dense, template.dense.triangles) == 0
+
+
+def test_a_face_only_scan_is_fitted_with_the_face_mask_alone(template):
+    """Cut to the face, the same target has nothing for the head's ears, skull and neck: the head
+    is not fitted (fitting it there measured worse than the mask) and the result is the mask's."""
+    from scipy.spatial import cKDTree
+
+    from faceapp.core.mesh import Mesh
+
+    case = ground_truth.make_case("remesh5k_A", template)
+    triangles = case.mesh.triangles
+    near = cKDTree(case.true_positions["dense"]).query(case.mesh.vertices[triangles].mean(axis=1))[0]
+    face_only = SurfaceIndex.from_mesh(Mesh.from_triangles(case.mesh.vertices, triangles[near < 0.01 * case.face_size]))
+    result = register(face_only, case.landmarks, template, RegistrationOptions(dense=False))
+    assert not result.head_fitted and result.head_coverage < 0.1
+    mask = register(face_only, case.landmarks, template, RegistrationOptions(dense=False, coarse_extent="face"))
+    np.testing.assert_array_equal(result.coarse, mask.coarse)

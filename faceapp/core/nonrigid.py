@@ -154,6 +154,9 @@ class RegistrationOptions:
                          all); the rest fit the face level alone, from the face read off the head.
                          3 (stiffness 1000, 300, 100): 4 measured 10% better on ground truth but
                          moved the demo bust's lip line by a vertex row (ADR 0003 round 4)
+    head_min_coverage  : the head is fitted only when at least this fraction of its vertices beyond
+                         the face find a match at the rest placement (a face-only scan: none; it
+                         then fits the face mask alone, see :func:`_head_coverage`)
     head_max_distance  : the head's longest accepted match (fraction of the face size; the face
                          levels keep ``max_distance``). Measured 0.05 / 0.08 / 0.12 for every level:
                          ground truth better (scale100_D_zup p95 2.06 / 1.42 / 1.53%, the stretched
@@ -239,6 +242,7 @@ class RegistrationOptions:
     coarse_extent: str = "head"
     head_steps: int | None = 3
     head_max_distance: float = 0.12
+    head_min_coverage: float = 0.3
     workers: int = 1
 
     def __post_init__(self):
@@ -268,6 +272,8 @@ class RegistrationOptions:
             raise ValueError("landmark_warp must be non-negative")
         if self.rest_affine_fraction is not None and not 0 <= self.rest_affine_fraction <= 1:
             raise ValueError("rest_affine_fraction must be None (adaptive) or in [0, 1]")
+        if not 0 <= self.head_min_coverage <= 1:
+            raise ValueError("head_min_coverage must be in [0, 1]")
         if self.coarse_extent not in COARSE_EXTENTS:
             raise ValueError(f"coarse_extent must be one of {COARSE_EXTENTS}, got {self.coarse_extent!r}")
         if self.stretched_affine_regularization is not None and self.stretched_affine_regularization < 0:
@@ -317,6 +323,9 @@ class RegistrationResult:
     flipped_normals     : the target's normals were found to point inward and were reversed
     rest_fraction       : how far from the similarity toward the affine the rest shape was placed
                           (:func:`faceapp.core.rigid.adaptive_rest_fraction` unless set)
+    head_coverage       : fraction of the head level's vertices beyond the face that found a match
+                          at the rest placement (:func:`_head_coverage`; 0 without a head level)
+    head_fitted         : the coarse stage's stiff steps fitted the head level
     """
 
     dense: FloatArray
@@ -330,6 +339,8 @@ class RegistrationResult:
     flipped_normals: bool = False
     residual: float = 0.0
     rest_fraction: float = 1.0
+    head_coverage: float = 0.0
+    head_fitted: bool = False
 
 
 def landmark_confidence_weights(confidence, floor: float = 0.1) -> FloatArray:
@@ -924,6 +935,28 @@ def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio
 
 
 # ---------------------------------------------------------------------- the whole registration
+#: head level vertices farther than this (fraction of the face size) from the face mask are
+#: "beyond the face": the ears, skull and neck whose matches tell whether the target has a head
+HEAD_BEYOND_FACE = 0.05
+
+
+def _head_coverage(template, placement, index: SurfaceIndex, options, face_size: float) -> float:
+    """Fraction of the head level's vertices beyond the face (:data:`HEAD_BEYOND_FACE`) with a
+    compatible match at ``placement``. Measured: 0.59-0.91 on heads and busts, 0.36 on the ogre
+    brucewick, 0.13 on the monkey suzanne, 0.00 on face-only scans and masks (where fitting the
+    head measured worse than the mask alone: remesh20k_B cut to the face p95 2.27 -> 3.11%)."""
+    from scipy.spatial import cKDTree
+
+    head, coarse = np.asarray(template.head.neutral), np.asarray(template.coarse.neutral)
+    lm = template.coarse.landmark_positions()
+    beyond = cKDTree(coarse).query(head)[0] > HEAD_BEYOND_FACE * float(np.linalg.norm(lm.max(0) - lm.min(0)))
+    placed = placement.apply(head)[beyond]
+    normals = vertex_normals(placement.apply(head), np.asarray(template.head.triangles))[beyond]
+    distance = options.head_max_distance * face_size
+    matches = index.closest(placed, options.workers, search_radius=SEARCH_RADIUS * distance)
+    return float(compatible_matches(matches, placed, normals, distance, options.max_normal_angle).mean())
+
+
 def _carry(matrix, rest: FloatArray, fitted: FloatArray, fitted_rest: FloatArray) -> FloatArray:
     """(m, 3) float: ``rest`` (m, 3) moved by a fitted level's displacement carried by ``matrix``
     ((m, n) sparse: the upsampling stencil, or the head -> face embedding)."""
@@ -1033,6 +1066,8 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     warped_rest = options.rest_placement in ("warp", "similarity_warp")
     # the coarse stage fits the head level when there is one (the face read off it), else the face
     use_head = options.coarse_extent == "head" and getattr(template, "head", None) is not None
+    head_coverage = _head_coverage(template, placement, index, options, face_size) if use_head else 0.0
+    use_head = use_head and head_coverage >= options.head_min_coverage
     level = template.head if use_head else coarse
     level_neutral = np.asarray(level.neutral, dtype=np.float64)
     level_rest = placement.apply(level_neutral)
@@ -1108,7 +1143,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     return RegistrationResult(dense=x_dense, coarse=x_coarse, similarity=similarity, affine=affine,
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
                               face_size=face_size, flipped_normals=flipped, residual=residual,
-                              rest_fraction=rest_fraction)
+                              rest_fraction=rest_fraction, head_coverage=head_coverage, head_fitted=use_head)
 
 
 def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,

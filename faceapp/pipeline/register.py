@@ -268,8 +268,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         "registration": {
             "coarse_vertices": template.coarse.n_vertices,
             "dense_vertices": template.dense.n_vertices,
-            "head_vertices": (template.head.n_vertices if options.coarse_extent == "head"
-                              and getattr(template, "head", None) is not None else 0),
+            "head_vertices": template.head.n_vertices if result.head_fitted else 0,
+            "head_coverage": float(result.head_coverage),
             "iterations": dict(result.iterations),
             "face_size": size,
             "fit_error": fit,
