@@ -950,8 +950,9 @@ def _head_coverage(template, placement, index: SurfaceIndex, options, face_size:
     head, coarse = np.asarray(template.head.neutral), np.asarray(template.coarse.neutral)
     lm = template.coarse.landmark_positions()
     beyond = cKDTree(coarse).query(head)[0] > HEAD_BEYOND_FACE * float(np.linalg.norm(lm.max(0) - lm.min(0)))
-    placed = placement.apply(head)[beyond]
-    normals = vertex_normals(placement.apply(head), np.asarray(template.head.triangles))[beyond]
+    placed_head = placement.apply(head)
+    placed = placed_head[beyond]
+    normals = vertex_normals(placed_head, np.asarray(template.head.triangles))[beyond]
     distance = options.head_max_distance * face_size
     matches = index.closest(placed, options.workers, search_radius=SEARCH_RADIUS * distance)
     return float(compatible_matches(matches, placed, normals, distance, options.max_normal_angle).mean())

@@ -20,6 +20,7 @@ barycentric coordinates in its closest head triangle).
 from __future__ import annotations
 
 import argparse
+import io
 import sys
 from pathlib import Path
 
@@ -121,8 +122,6 @@ def main(argv: list[str] | None = None) -> int:
     if not (data / "FaceXModel" / "generic_neutral_mesh.obj").is_file():
         print(f"build_head: no ICT-FaceKit data in {data}", file=sys.stderr)
         return 1
-    import io
-
     arrays = build(data)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
