@@ -10,6 +10,7 @@ import pytest
 
 from faceapp.core import metrics
 from faceapp.core.correspondence import SurfaceIndex
+from faceapp.core.rigid import stretch_ratio
 from faceapp.core.nonrigid import (REST_PLACEMENTS, RegistrationOptions, _LevelFit, deformation_gradient_operator,
                                    landmark_warp, register, triangle_pairs)
 
@@ -118,11 +119,6 @@ def test_the_warp_uses_only_landmarks_of_full_weight(case, template):
     np.testing.assert_array_equal(warped, register(index, case.landmarks, template, options).coarse)
 
 
-def _stretch_ratio(similarity, linear) -> float:
-    stretches = np.linalg.svd(np.linalg.solve(similarity.linear, linear), compute_uv=False)
-    return float(stretches.max() / stretches.min())
-
-
 def test_a_stretched_face_gets_its_affine_refitted_with_a_weaker_pull(case, template):
     """The adaptive rest refits a stretched face's affine closer to its true stretch; a face of
     the template's proportions (rest = the similarity) keeps the regularised fit."""
@@ -134,9 +130,9 @@ def test_a_stretched_face_gets_its_affine_refitted_with_a_weaker_pull(case, temp
     assert refitted.rest_fraction == held.rest_fraction == 1.0
     rest = np.c_[template.coarse.neutral, np.ones(len(template.coarse.neutral))]
     true_linear = np.linalg.lstsq(rest, stretched.true_positions["coarse"], rcond=None)[0][:3].T
-    truth = _stretch_ratio(refitted.similarity, true_linear)
-    assert abs(_stretch_ratio(refitted.similarity, refitted.affine.linear) - truth) < \
-        0.5 * abs(_stretch_ratio(held.similarity, held.affine.linear) - truth)
+    truth = stretch_ratio(refitted.similarity, true_linear)
+    assert abs(stretch_ratio(refitted.similarity, refitted.affine.linear) - truth) < \
+        0.5 * abs(stretch_ratio(held.similarity, held.affine.linear) - truth)
     assert refitted.iterations["affine"] > held.iterations["affine"]
 
     normal = [register(SurfaceIndex.from_mesh(case.mesh), case.landmarks, template,

@@ -37,6 +37,7 @@ or stop iterating) and returns a :class:`RegistrationResult` (``StopIteration.va
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, replace
 
@@ -940,17 +941,25 @@ def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio
 HEAD_BEYOND_FACE = 0.05
 
 
+@functools.lru_cache(maxsize=4)
+def _head_beyond_face(template) -> np.ndarray:
+    """(n_head,) bool: the head level's vertices beyond the face (:data:`HEAD_BEYOND_FACE`), once
+    per template."""
+    from scipy.spatial import cKDTree
+
+    lm = template.coarse.landmark_positions()
+    size = float(np.linalg.norm(lm.max(axis=0) - lm.min(axis=0)))
+    return cKDTree(np.asarray(template.coarse.neutral)).query(np.asarray(template.head.neutral))[0] > \
+        HEAD_BEYOND_FACE * size
+
+
 def _head_coverage(template, placement, index: SurfaceIndex, options, face_size: float) -> float:
     """Fraction of the head level's vertices beyond the face (:data:`HEAD_BEYOND_FACE`) with a
     compatible match at ``placement``. Measured: 0.59-0.91 on heads and busts, 0.36 on the ogre
     brucewick, 0.13 on the monkey suzanne, 0.00 on face-only scans and masks (where fitting the
     head measured worse than the mask alone: remesh20k_B cut to the face p95 2.27 -> 3.11%)."""
-    from scipy.spatial import cKDTree
-
-    head, coarse = np.asarray(template.head.neutral), np.asarray(template.coarse.neutral)
-    lm = template.coarse.landmark_positions()
-    beyond = cKDTree(coarse).query(head)[0] > HEAD_BEYOND_FACE * float(np.linalg.norm(lm.max(0) - lm.min(0)))
-    placed_head = placement.apply(head)
+    beyond = _head_beyond_face(template)
+    placed_head = placement.apply(np.asarray(template.head.neutral))
     placed = placed_head[beyond]
     normals = vertex_normals(placed_head, np.asarray(template.head.triangles))[beyond]
     distance = options.head_max_distance * face_size

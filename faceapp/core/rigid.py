@@ -164,6 +164,14 @@ ISOTROPIC_STRETCH = 1.10
 ANISOTROPIC_STRETCH = 1.20
 
 
+def stretch_ratio(similarity: Similarity, linear) -> float:
+    """Largest / smallest stretch of the (3, 3) map ``linear`` relative to ``similarity`` (1: a
+    similarity)."""
+    stretches = np.linalg.svd(np.linalg.solve(similarity.linear, np.asarray(linear, dtype=np.float64)),
+                              compute_uv=False)
+    return float(stretches.max() / stretches.min())
+
+
 def adaptive_rest_fraction(similarity: Similarity, affine: "Affine") -> float:
     """How far toward the affine fit the registration's rest shape is placed, in [0, 1].
 
@@ -174,8 +182,7 @@ def adaptive_rest_fraction(similarity: Similarity, affine: "Affine") -> float:
     :data:`ANISOTROPIC_STRETCH`: a stylised character, a long or wide face) needs the affine's
     stretch in its rest. In between: a smoothstep blend (:func:`blended_placement`).
     """
-    stretches = np.linalg.svd(np.linalg.solve(similarity.linear, affine.linear), compute_uv=False)
-    ratio = float(stretches.max() / stretches.min())
+    ratio = stretch_ratio(similarity, affine.linear)
     t = np.clip((ratio - ISOTROPIC_STRETCH) / (ANISOTROPIC_STRETCH - ISOTROPIC_STRETCH), 0.0, 1.0)
     return float(t * t * (3.0 - 2.0 * t))
 
