@@ -254,3 +254,22 @@ def test_lips_and_lids_keep_their_side_through_a_real_registration(level):
                     <= 0.02 * face_size]
         if len(wrong):
             assert error[wrong].max() <= error[np.setdiff1d(near, wrong)].max(), opening
+
+
+def test_a_vertex_whose_side_is_known_lands_nowhere_on_the_other_lip(level):
+    """A cut rim's vertex has its lip fixed by the target's structure (``target_sides``). Where it
+    lies on the other lip's surface (a fused scan's strip after a registration a row off), it is
+    landed again anywhere but on that lip: not only off the other lip's half next to the loop,
+    whose edge it would then land just beyond, still moving with the jaw."""
+    target = Mesh.from_triangles(level.neutral, level.triangles)
+    near = opening_regions(level.neutral, level.triangles, level.opening_sides, MappingOptions().opening_zone, ratio=1.0)
+    wide = opening_regions(level.neutral, level.triangles, level.opening_sides, 2 * MappingOptions().opening_zone,
+                           ratio=1.0)
+    lower_lip = np.unique(level.triangles[near["mouth_lower"]])
+    lower_lip = np.setdiff1d(lower_lip, np.unique(level.triangles[near["mouth_upper"]]))
+    declared_upper = lower_lip[::3]
+    mapping = mesh_movement_map(target, level.neutral, level.triangles, opening_sides=level.opening_sides,
+                                target_sides={"mouth_upper": declared_upper})
+    given = declared_upper[np.isin(declared_upper, mapping.sides["mouth_upper"])]
+    assert len(given) >= 0.8 * len(declared_upper)
+    assert not np.isin(mapping.triangles[given], wide["mouth_lower"]).any()

@@ -510,22 +510,28 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
         regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0)
         sides = _assign_sides(p, normals, tri, q, f, surface.border_edges, opening_sides, regions, options,
                               face_size, target_edges, target_sides)
+        # a vertex whose side the target's structure fixes must not land anywhere on the other
+        # lip or lid, not only on its half next to the loop: the other side of twice the zone
+        wide = (opening_regions(shape, f, opening_sides, 2.0 * options.opening_zone, ratio=1.0)
+                if target_sides else regions)
         centroids = q[f].mean(axis=1)
         for name, members in sides.items():
             opening, side = name.rsplit("_", 1)
-            other = regions.get(f"{opening}_{'lower' if side == 'upper' else 'upper'}")
-            if other is None or len(members) == 0:
+            other_name = f"{opening}_{'lower' if side == 'upper' else 'upper'}"
+            if other_name not in regions or len(members) == 0:
                 continue
-            wrong = members[np.isin(tri[members], other)]
-            if len(wrong) == 0:
-                continue
-            # land again on this opening's neighbourhood without the other lip or lid
+            known = np.isin(members, np.asarray((target_sides or {}).get(name, []), dtype=np.int64))
             loop = np.union1d(opening_sides[f"{opening}_upper"], opening_sides[f"{opening}_lower"])
             radius = 2.0 * options.opening_zone * _opening_width(q, opening_sides, opening)
             near, _ = cKDTree(q[loop]).query(centroids, k=1, distance_upper_bound=radius)
-            allowed = np.setdiff1d(np.flatnonzero(np.isfinite(near)), other)
-            again = _TemplateSurface(q, f, allowed, surface.border_edges)
-            store(wrong, again.land(p[wrong], normals[wrong], max_d, min_cos, False))
+            for group, other in ((members[~known], regions[other_name]), (members[known], wide[other_name])):
+                wrong = group[np.isin(tri[group], other)]
+                if len(wrong) == 0:
+                    continue
+                # land again on this opening's neighbourhood without the other lip or lid
+                allowed = np.setdiff1d(np.flatnonzero(np.isfinite(near)), other)
+                again = _TemplateSurface(q, f, allowed, surface.border_edges)
+                store(wrong, again.land(p[wrong], normals[wrong], max_d, min_cos, False))
 
     compatible = cos >= min_cos
     on_face = (landed > 0) & (dist <= max_d) & ~border & compatible
