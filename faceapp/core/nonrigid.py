@@ -153,8 +153,9 @@ class RegistrationOptions:
                          see ADR 0003 round 4
     head_steps         : with the head: how many of the coarse schedule's first steps fit it (None:
                          all); the rest fit the face level alone, from the face read off the head.
-                         3 (stiffness 1000, 300, 100): 4 measured 10% better on ground truth but
-                         moved the demo bust's lip line by a vertex row (ADR 0003 round 4)
+                         5 (stiffness 1000 down to 5): mean correspondence p95 3 / 4 / 5 / 6 / all
+                         steps 1.22 / 1.11 / 1.09 / 1.09 / 1.13% on ground-truth meshes, shared
+                         targets' fit as good or better (ADR 0003 round 5)
     head_min_coverage  : the head is fitted only when at least this fraction of its vertices beyond
                          the face find a match at the rest placement (a face-only scan: none; it
                          then fits the face mask alone, see :func:`_head_coverage`)
@@ -241,7 +242,7 @@ class RegistrationOptions:
     rest_affine_fraction: float | None = None
     stretched_affine_regularization: float | None = 0.03
     coarse_extent: str = "head"
-    head_steps: int | None = 3
+    head_steps: int | None = 5
     head_max_distance: float = 0.12
     head_min_coverage: float = 0.3
     workers: int = 1
