@@ -3,9 +3,9 @@
 A :class:`SurfaceIndex` is built once per target. For a mesh it samples the surface densely
 and deterministically (area-uniform: every triangle gets ``m * m`` samples on a regular
 barycentric grid, ``m`` growing with its area, at least its centroid) into a
-``scipy.spatial.cKDTree``; a query takes the triangles of the ``k`` nearest samples as
-candidates and projects exactly onto each distinct one (:func:`closest_barycentric`). This is exact
-on meshes of any density: a sparse 468-vertex mask gets many samples per triangle, a
+``pykdtree`` k-d tree (multi-threaded: twice as fast here as scipy's ``cKDTree``); a query
+takes the triangles of the ``k`` nearest samples as candidates and projects exactly onto each
+distinct one (:func:`closest_barycentric`). This is exact on meshes of any density: a sparse 468-vertex mask gets many samples per triangle, a
 1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
 (:func:`faceapp.core.geometry.point_cloud_normals`) unless the file gives normals, and an
 estimated boundary (points whose neighbourhood lies to one side).
@@ -63,6 +63,14 @@ class SurfaceMatches:
 
     def __len__(self) -> int:
         return len(self.points)
+
+
+def _KDTree(points):
+    """A pykdtree k-d tree of ``points`` ((n, 3) float64; its queries use every core through
+    OpenMP, and mark a neighbour missing within a bound by index ``n``, as scipy's do)."""
+    from pykdtree.kdtree import KDTree
+
+    return KDTree(np.ascontiguousarray(points, dtype=np.float64))
 
 
 def _unit(vectors: FloatArray) -> FloatArray:
@@ -167,8 +175,6 @@ class SurfaceIndex:
 
     def __init__(self, vertices, triangles=None, normals=None, *, samples: int = DEFAULT_SAMPLES,
                  candidates: int | None = None):
-        from scipy.spatial import cKDTree
-
         self.vertices = as_finite_points(vertices, "target vertices")
         if len(self.vertices) == 0:
             raise ValueError("the target has no vertices")
@@ -185,7 +191,7 @@ class SurfaceIndex:
             self.vertex_normals = normals if normals is not None else point_cloud_normals(self.vertices, CLOUD_NEIGHBOURS)
             self.normals_estimated = normals is None
             self.face_normals = self.vertex_normals
-            self._tree = cKDTree(self.vertices)
+            self._tree = _KDTree(self.vertices)
             self.boundary_vertex = self._cloud_boundary()
             self.triangle_boundary_edge = np.zeros((0, 3), bool)
         else:
@@ -196,11 +202,11 @@ class SurfaceIndex:
             self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f)
             self._mark_boundary()
             points, self._sample_triangle = surface_samples(self.vertices, f, samples)
-            self._tree = cKDTree(points)
+            self._tree = _KDTree(points)
             corners = self.vertices[f]
-            self._corner_a = corners[:, 0].copy()
-            self._edge_ab = corners[:, 1] - corners[:, 0]
-            self._edge_ac = corners[:, 2] - corners[:, 0]
+            # one row per triangle: a corner and its two edges (one gather per query)
+            self._corner_and_edges = np.ascontiguousarray(np.concatenate(
+                [corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=1))
             if self.candidates is None:
                 self.candidates = DENSE_CANDIDATES if len(points) < 4 * len(f) else SPARSE_CANDIDATES
         self.candidates = int(self.candidates or 1)
@@ -259,20 +265,19 @@ class SurfaceIndex:
         return np.linalg.norm(offset, axis=1) > CLOUD_BOUNDARY_OFFSET * np.where(spread > 0, spread, np.inf)
 
     # ------------------------------------------------------------------ queries
-    def closest(self, points, workers: int = 1, search_radius: float | None = None) -> SurfaceMatches:
+    def closest(self, points, search_radius: float | None = None) -> SurfaceMatches:
         """The closest target point of every query point.
 
         points        : (m, 3) float
-        workers       : threads for the tree query (-1: all cores)
         search_radius : only look this far (target units): a point with no surface sample that
                         close gets distance inf (its other fields are placeholders). A caller
                         that rejects matches beyond some distance passes a radius a little
                         larger than it: far points then cost little to query
         """
-        q = as_finite_points(points, "query points")
-        bound = np.inf if search_radius is None else float(search_radius)
+        q = np.ascontiguousarray(as_finite_points(points, "query points"), dtype=np.float64)
+        bound = None if search_radius is None or not np.isfinite(search_radius) else float(search_radius)
         if self.is_points:
-            distance, index = self._tree.query(q, k=1, workers=workers, distance_upper_bound=bound)
+            distance, index = self._tree.query(q, k=1, distance_upper_bound=bound)
             index = np.asarray(index, dtype=np.int64)
             missing = index >= len(self.vertices)
             index[missing] = 0
@@ -282,8 +287,8 @@ class SurfaceIndex:
                 barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
                 on_boundary=self.boundary_vertex[index], unoriented=self.normals_estimated)
         k = min(self.candidates, self._tree.n)
-        _, sample = self._tree.query(q, k=k, workers=workers, distance_upper_bound=bound)
-        sample = np.asarray(sample).reshape(len(q), k)
+        _, sample = self._tree.query(q, k=k, distance_upper_bound=bound)
+        sample = np.asarray(sample, dtype=np.int64).reshape(len(q), k)
         found = sample < self._tree.n                                   # False: no sample within the radius
         # the k nearest samples' triangles, each distinct one projected onto once
         candidate = np.where(found, self._sample_triangle[np.minimum(sample, self._tree.n - 1)], -1)
@@ -295,7 +300,8 @@ class SurfaceIndex:
         candidate[none, -1] = 0
         row, column = np.nonzero(distinct)
         pair_triangle = candidate[row, column]
-        a, ab, ac = self._corner_a[pair_triangle], self._edge_ab[pair_triangle], self._edge_ac[pair_triangle]
+        gathered = self._corner_and_edges[pair_triangle]
+        a, ab, ac = gathered[:, 0:3], gathered[:, 3:6], gathered[:, 6:9]
         pair_bary = closest_barycentric(a, ab, ac, q[row])
         pair_points = a + pair_bary[:, 1:2] * ab + pair_bary[:, 2:3] * ac
         squared = np.full(candidate.shape, np.inf)
@@ -323,9 +329,14 @@ class SurfaceIndex:
         on_vertex = ((bary >= 1 - tolerance) & self.boundary_vertex[corner_vertex]).any(axis=1)
         return on_edge | on_vertex
 
-    def distances(self, points, workers: int = 1) -> FloatArray:
+    def distances(self, points) -> FloatArray:
         """(m,) float: distance of every query point to the target surface."""
-        return self.closest(points, workers).distances
+        return self.closest(points).distances
+
+    def nearest_point(self, points) -> IntArray:
+        """(m,) int: the nearest indexed point (a cloud's point, a mesh's surface sample) of each."""
+        q = np.ascontiguousarray(as_finite_points(points, "query points"), dtype=np.float64)
+        return np.asarray(self._tree.query(q, k=1)[1], dtype=np.int64)
 
 
 def compatible_matches(matches: SurfaceMatches, query_points, query_normals, max_distance: float,

@@ -204,7 +204,6 @@ class RegistrationOptions:
     confidence_floor   : :func:`landmark_confidence_weights`' floor, for landmarks given with a
                          confidence (proposed ones; placed ones weigh 1); not measured here (the
                          ground-truth landmarks carry no confidence)
-    workers            : threads for closest-point queries (-1: all cores)
     """
 
     coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 20, 10),
@@ -245,7 +244,6 @@ class RegistrationOptions:
     head_steps: int | None = 5
     head_max_distance: float = 0.12
     head_min_coverage: float = 0.3
-    workers: int = 1
 
     def __post_init__(self):
         if self.smoothness not in SMOOTHNESS_TERMS:
@@ -842,7 +840,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
         base = (b * fit.smooth + c * landmark_gram + m * fit.membrane).tocsr()
         for _ in range(step.max_iterations):
             normals = vertex_normals(x, fit.triangles)
-            matches = index.closest(x, options.workers, search_radius=SEARCH_RADIUS * max_distance)
+            matches = index.closest(x, search_radius=SEARCH_RADIUS * max_distance)
             keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
             if options.curvature_filter and target_curvature is not None:
                 keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
@@ -924,7 +922,7 @@ def _curvature_agrees(fit, x, matches, index, target_curvature, face_size, ratio
     """
     k_template = gaussian_curvature(x, fit.triangles) * face_size ** 2
     if index.is_points:
-        k_target = target_curvature[np.asarray(index._tree.query(matches.points)[1])]
+        k_target = target_curvature[index.nearest_point(matches.points)]
     else:
         corners = index.triangles[matches.triangles]
         k_target = np.einsum("mk,mk->m", matches.barycentric, target_curvature[corners])
@@ -964,7 +962,7 @@ def _head_coverage(template, placement, index: SurfaceIndex, options, face_size:
     placed = placed_head[beyond]
     normals = vertex_normals(placed_head, np.asarray(template.head.triangles))[beyond]
     distance = options.head_max_distance * face_size
-    matches = index.closest(placed, options.workers, search_radius=SEARCH_RADIUS * distance)
+    matches = index.closest(placed, search_radius=SEARCH_RADIUS * distance)
     return float(compatible_matches(matches, placed, normals, distance, options.max_normal_angle).mean())
 
 
