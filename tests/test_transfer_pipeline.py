@@ -164,6 +164,15 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
     # (within CORNER_RADIUS of a corner the lips really meet and nothing is cut)
     middle = _between_corners(cut.vertices[e].mean(axis=1), conformed, template.dense, "mouth", 1.5 * size)
     assert not (joining & middle).any()
+    # and no edge of either lip hangs across the opened mouth: near the corners the template's lip
+    # triangles are about as near to either loop, and a vertex of the upper lip must not land on
+    # one that moves with the jaw (measured before: 58 edges stretched 3x by jawOpen between the
+    # corners, 45 by mouthFunnel; now 9 and 1, all beside a corner)
+    before = np.linalg.norm(cut.vertices[e[:, 0]] - cut.vertices[e[:, 1]], axis=1)
+    for shape, most in (("jawOpen", 15), ("mouthFunnel", 5)):
+        d = opened.delta(shape)
+        after = np.linalg.norm(cut.vertices[e[:, 0]] + d[e[:, 0]] - cut.vertices[e[:, 1]] - d[e[:, 1]], axis=1)
+        assert ((after > 3 * before) & middle).sum() <= most, shape
 
 
 @pytest.mark.slow
@@ -288,3 +297,31 @@ def test_expression_scale_absolute_converts_units_only(template):
             unit_length(bad)
     with pytest.raises(JobSettingsError, match="units"):
         transfer_to_target(target, scaled, template, expression_scale="absolute", **common)
+
+
+def test_each_opening_is_told_by_the_shape_that_moves_one_of_its_sides(template):
+    """``opening_motion``: jawOpen for the mouth (its lower lip moves), for each eye the blink that
+    closes it (its upper lid moves); the mapping's ``_moving_like`` then labels the template's
+    triangles near each loop by that motion: beside the middle of a loop, that loop's side."""
+    from faceapp.core.mapping import _moving_like, opening_regions
+    from faceapp.pipeline.transfer import opening_motion
+
+    lvl = template.dense
+    motion = opening_motion(template)
+    assert set(motion) == {"mouth", "eye_L", "eye_R"}
+    names = list(lvl.shape_names)
+    assert np.array_equal(motion["mouth"], np.asarray(lvl.deviations[names.index("jawOpen")]))
+    for eye in ("eye_L", "eye_R"):
+        up, low = (np.asarray(lvl.opening_sides[f"{eye}_{side}"]) for side in ("upper", "lower"))
+        moved = np.linalg.norm(motion[eye], axis=1)
+        assert moved[up].mean() > 3 * moved[low].mean()
+    assert not np.array_equal(motion["eye_L"], motion["eye_R"])
+    wide = opening_regions(lvl.neutral, lvl.triangles, lvl.opening_sides, 1.0, ratio=1.0)
+    moving = _moving_like(np.asarray(lvl.neutral), np.asarray(lvl.triangles), lvl.opening_sides, wide, motion)
+    for opening in ("mouth", "eye_L", "eye_R"):
+        for side in ("upper", "lower"):
+            loop = np.asarray(lvl.opening_sides[f"{opening}_{side}"])
+            middle = loop[len(loop) // 2]
+            beside = np.flatnonzero((np.asarray(lvl.triangles) == middle).any(axis=1))
+            beside = beside[np.isin(beside, wide[f"{opening}_{side}"])]
+            assert len(beside) and np.isin(beside, moving[f"{opening}_{side}"]).all(), (opening, side)

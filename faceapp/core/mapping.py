@@ -406,7 +406,8 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
 def movement_map(target_vertices, conformed, triangles, *, target_normals=None, target_components=None,
                  target_edges=None, opening_sides: dict | None = None, template_neutral=None,
                  face_size: float | None = None, options: MappingOptions | None = None,
-                 unsigned_normals: bool = False, target_sides: dict | None = None) -> MovementMap:
+                 unsigned_normals: bool = False, target_sides: dict | None = None,
+                 opening_motion: dict | None = None) -> MovementMap:
     """The sparse movement map from the conformed template to every target vertex.
 
     target_vertices   : (N, 3) float the user's target, in its own order and units
@@ -427,6 +428,11 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     target_sides      : {"mouth_upper": (k,) int, ...} target vertices whose lip/lid side is known
                         from the target's own structure (a cut opening: the polygons on each side
                         of the cut); they get that side whatever the geometry says
+    opening_motion    : {"mouth": (n, 3) float, ...} the template's deviation of a shape that moves
+                        one side of the opening far more than the other (jawOpen, a blink). A
+                        vertex with a ``target_sides`` side does not land where the template moves
+                        like the other side's loop (near the mouth corners the two lips' triangles
+                        are about as near to either loop, but move apart)
     """
     options = options or MappingOptions()
     p = as_finite_points(target_vertices, "target_vertices")
@@ -514,6 +520,16 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
         # lip or lid, not only on its half next to the loop: the other side of twice the zone
         wide = (opening_regions(shape, f, opening_sides, 2.0 * options.opening_zone, ratio=1.0)
                 if target_sides else regions)
+        if target_sides and opening_motion:
+            # and where the template moves like one side's loop, it is that side's, whatever the geometry
+            moving = _moving_like(shape, f, opening_sides, wide, opening_motion)
+            none = np.zeros(0, np.int64)
+            widened = {}
+            for name, tris in wide.items():     # the triangles a vertex of the *other* side avoids
+                opening, side = name.rsplit("_", 1)
+                moves_like_other = moving.get(f"{opening}_{'lower' if side == 'upper' else 'upper'}", none)
+                widened[name] = np.setdiff1d(np.union1d(tris, moving.get(name, none)), moves_like_other)
+            wide = widened
         centroids = q[f].mean(axis=1)
         for name, members in sides.items():
             opening, side = name.rsplit("_", 1)
@@ -554,6 +570,34 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     keep = vals != 0
     weights = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n_target, len(q)))
     return MovementMap(weights, tri, bary, dist, landed, on_face, falloff, f, sides, float(face_size))
+
+
+def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:
+    """{"<opening>_<side>": template triangles of ``regions`` (both sides) that move like that side's loop}.
+
+    A triangle moves like one side when its mean deviation under the opening's shape
+    (``opening_motion[opening]`` (n, 3)) is nearer than ``clear`` times its distance to the other
+    side's: compared with the nearest loop vertex of each side (on the template ``shape``).
+    """
+    from scipy.spatial import cKDTree
+
+    out = {}
+    centroids = shape[f].mean(axis=1)
+    for opening, motion in opening_motion.items():
+        up_name, low_name = f"{opening}_upper", f"{opening}_lower"
+        if up_name not in regions or low_name not in regions:
+            continue
+        d = np.asarray(motion, dtype=np.float64)
+        zone = np.union1d(regions[up_name], regions[low_name])
+        moved = d[f[zone]].mean(axis=1)
+        gaps = []
+        for name in (up_name, low_name):
+            loop = np.asarray(opening_sides[name], dtype=np.int64)
+            _, nearest = cKDTree(shape[loop]).query(centroids[zone])
+            gaps.append(np.linalg.norm(moved - d[loop[nearest]], axis=1))
+        out[up_name] = zone[gaps[0] < clear * gaps[1]]
+        out[low_name] = zone[gaps[1] < clear * gaps[0]]
+    return out
 
 
 def _still_parts(components: IntArray, on_face: BoolArray, follow_fraction: float) -> BoolArray:

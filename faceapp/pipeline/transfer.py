@@ -154,6 +154,27 @@ def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[t
     return tuple(names), tuple(kinds), np.concatenate(deviations)
 
 
+#: the source shapes that move one side of each kind of opening far more than the other
+OPENING_SHAPES = {"mouth": ("jawOpen",), "eye": ("eyeBlink_L", "eyeBlink_R")}
+
+
+def opening_motion(template) -> dict:
+    """{opening: (n, 3) float}: for each of the template's openings, the deviation of the
+    :data:`OPENING_SHAPES` candidate that moves its loop farthest (a blink: the eye it closes),
+    on the transfer level (:func:`faceapp.core.mapping.movement_map`'s ``opening_motion``)."""
+    lvl = template.level(LEVEL)
+    names = list(lvl.shape_names)
+    out = {}
+    for opening in lvl.openings:
+        candidates = [n for n in OPENING_SHAPES.get(opening.split("_")[0], ()) if n in names]
+        if not candidates:
+            continue
+        loop = np.union1d(lvl.opening_sides[f"{opening}_upper"], lvl.opening_sides[f"{opening}_lower"])
+        motions = [np.asarray(lvl.deviations[names.index(n)], dtype=np.float64) for n in candidates]
+        out[opening] = max(motions, key=lambda d: float(np.linalg.norm(d[loop], axis=1).mean()))
+    return out
+
+
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
                        close_lids: bool = True, expression_scale: str = "face", units=None,
@@ -189,7 +210,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     _check_cancelled(cancel)
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
-                                 target_sides=target_sides)
+                                 target_sides=target_sides,
+                                 opening_motion=opening_motion(template) if target_sides else None)
     target_deltas = movement.apply(template_deltas).astype(np.float32)
     t2 = time.perf_counter()
     expression = {"scale": expression_scale, "units": None if units is None else units,
