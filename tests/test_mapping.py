@@ -262,9 +262,9 @@ def test_a_vertex_whose_side_is_known_lands_nowhere_on_the_other_lip(level):
     landed again anywhere but on that lip: not only off the other lip's half next to the loop,
     whose edge it would then land just beyond, still moving with the jaw."""
     target = Mesh.from_triangles(level.neutral, level.triangles)
-    near = opening_regions(level.neutral, level.triangles, level.opening_sides, MappingOptions().opening_zone, ratio=1.0)
-    wide = opening_regions(level.neutral, level.triangles, level.opening_sides, 2 * MappingOptions().opening_zone,
-                           ratio=1.0)
+    zone = MappingOptions().opening_zone
+    near = opening_regions(level.neutral, level.triangles, level.opening_sides, zone, ratio=1.0)
+    wide = opening_regions(level.neutral, level.triangles, level.opening_sides, 2 * zone, ratio=1.0)
     lower_lip = np.unique(level.triangles[near["mouth_lower"]])
     lower_lip = np.setdiff1d(lower_lip, np.unique(level.triangles[near["mouth_upper"]]))
     declared_upper = lower_lip[::3]

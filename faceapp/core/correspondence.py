@@ -5,8 +5,8 @@ and deterministically (area-uniform: every triangle gets ``m * m`` samples on a 
 barycentric grid, ``m`` growing with its area, at least its centroid) into a
 ``pykdtree`` k-d tree (multi-threaded: twice as fast here as scipy's ``cKDTree``); a query
 takes the triangles of the ``k`` nearest samples as candidates and projects exactly onto each
-distinct one (:func:`closest_barycentric`). This is exact on meshes of any density: a sparse 468-vertex mask gets many samples per triangle, a
-1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
+distinct one (:func:`closest_barycentric`). This is exact on meshes of any density: a sparse
+468-vertex mask gets many samples per triangle, a 1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
 (:func:`faceapp.core.geometry.point_cloud_normals`) unless the file gives normals, and an
 estimated boundary (points whose neighbourhood lies to one side).
 

@@ -9,12 +9,16 @@ made from, in the target's own vertex order.
 
 Never across an opening. Near the mouth and each eye, the template triangles are labelled by
 which lip or lid they belong to (the nearer side of the loop, geodesically on the template's own
-neutral; where that is unclear, e.g. beyond the corners, the side of the lip or lid line). A target vertex that lands in that zone is given a side from its own geometry:
-which lip or lid region of the conformed template is nearer, and which one faces the way its
-own normal does (where lips touch, the underside of the upper lip faces the top of the lower
-one), so a vertex of the target's upper lip lands on the template's upper lip even where the
-lips touch and the registration is off by a little. A vertex that projected onto the other side
-is projected again onto its own side only.
+neutral; where that is unclear, e.g. beyond the corners, the side of the lip or lid line). A
+target vertex that lands in that zone is given a side from its own geometry: which lip or lid
+region of the conformed template is nearer, and which one faces the way its own normal does
+(where lips touch, the underside of the upper lip faces the top of the lower one), so a vertex
+of the target's upper lip lands on the template's upper lip even where the lips touch and the
+registration is off by a little. A vertex that projected onto the other side is projected again
+onto its own side only. On a scan whose fused lips or lids were cut open (``target_sides``), a
+rim vertex's side is known: it lands nowhere on the other side, which then also takes in the
+triangles that move like the other side's loop under the shape that opens it
+(``opening_motion``; near the mouth corners the geometry cannot tell the lips apart).
 
 Coverage and falloff. A target vertex is on the face when it lands within ``max_distance`` of
 the template (a fraction of the face size) with compatible normals and not beyond the
@@ -573,7 +577,7 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
 
 
 def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:
-    """{"<opening>_<side>": template triangles of ``regions`` (both sides) that move like that side's loop}.
+    """{"<opening>_<side>": the triangles of ``regions`` (either side) that move like that side's loop}.
 
     A triangle moves like one side when its mean deviation under the opening's shape
     (``opening_motion[opening]`` (n, 3)) is nearer than ``clear`` times its distance to the other
