@@ -49,15 +49,19 @@ def point_cloud_normals(points, neighbours: int = 16) -> FloatArray:
 
     Oriented away from the cloud's centroid (right for a face or head seen from outside).
     """
-    from scipy.spatial import cKDTree
+    from pykdtree.kdtree import KDTree
 
-    p = as_points(points)
+    p = np.ascontiguousarray(as_points(points), dtype=np.float64)
     if len(p) < 3:
         return np.tile([0.0, 0.0, 1.0], (len(p), 1))
     k = min(neighbours, len(p))
-    _, index = cKDTree(p).query(p, k=k)
-    local = p[index] - p[index].mean(axis=1, keepdims=True)
-    covariance = np.einsum("mki,mkj->mij", local, local)
+    _, index = KDTree(p).query(p, k=k)
+    index = np.asarray(index, dtype=np.int64).reshape(len(p), k)
+    local = p[index] - p[index].mean(axis=1, keepdims=True)                 # (m, k, 3)
+    covariance = np.empty((len(p), 3, 3))
+    for i in range(3):                                                       # six sums, not one einsum
+        for j in range(i, 3):
+            covariance[:, i, j] = covariance[:, j, i] = np.einsum("mk,mk->m", local[:, :, i], local[:, :, j])
     _, eigenvectors = np.linalg.eigh(covariance)
     normals = eigenvectors[:, :, 0]
     outward = p - p.mean(axis=0)
