@@ -177,3 +177,38 @@ def test_cli_refuses_a_landmark_file_with_missing_landmarks(template, small_case
     err = capsys.readouterr().err
     assert "4 of the 44 landmarks are missing" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "report.json").exists()
+
+
+@pytest.mark.slow
+def test_an_unsure_head_coverage_fits_head_and_mask_and_keeps_the_closer(template, shared_data):
+    """A stylised head (the ogre brucewick) is between a full head and a face-only scan: both fits
+    run and the one closer to the target is kept; with the threshold alone it is the head's."""
+    from dataclasses import replace
+
+    from faceapp.core.nonrigid import RegistrationOptions
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+
+    mesh = load_mesh(next((shared_data / "targets" / "brucewick").glob("*.obj"))).mesh
+    landmarks = read_landmarks(Path(__file__).parent / "data" / "landmarks" / "brucewick.json",
+                               known_names=template.landmark_names)
+    options = RegistrationOptions()
+    low, high = options.head_unsure
+    report = run_registration(mesh, landmarks, options, template).report["registration"]
+    assert low <= report["head_coverage"] < high
+    choice = report["head_choice"]
+    assert set(choice) == {"head", "face"} and choice["head"] != choice["face"]
+    assert report["fit_error"]["mean"] == pytest.approx(min(choice.values()), rel=1e-9)
+    assert report["head_vertices"] == (template.head.n_vertices if choice["head"] < choice["face"] else 0)
+    alone = run_registration(mesh, landmarks, replace(options, head_unsure=None), template).report["registration"]
+    assert alone["head_choice"] is None and alone["head_vertices"] == template.head.n_vertices
+    assert alone["fit_error"]["mean"] == pytest.approx(choice["head"], rel=1e-9)
+
+
+def test_head_unsure_is_validated():
+    from faceapp.core.nonrigid import RegistrationOptions
+
+    for bad in ((0.5, 0.1), (-0.1, 0.5), (0.2, 1.5)):
+        with pytest.raises(ValueError, match="head_unsure"):
+            RegistrationOptions(head_unsure=bad)
+    assert RegistrationOptions(head_unsure=None).head_unsure is None

@@ -159,6 +159,12 @@ class RegistrationOptions:
     head_min_coverage  : the head is fitted only when at least this fraction of its vertices beyond
                          the face find a match at the rest placement (a face-only scan: none; it
                          then fits the face mask alone, see :func:`_head_coverage`)
+    head_unsure        : (low, high) coverages at which neither choice is clear (stylised heads: the
+                         ogre brucewick 0.26-0.36, the monkey suzanne 0.13-0.22; human heads and
+                         busts measure 0.59-0.91, face-only scans 0.00): both are fitted, the head
+                         and the face mask alone, and the one closer to the target kept (brucewick
+                         with proposed landmarks, coverage 0.26: 0.48% with the mask, 0.26% with the
+                         head; suzanne: the mask). None: the threshold alone decides
     head_max_distance  : the head's longest accepted match (fraction of the face size; the face
                          levels keep ``max_distance``). Measured 0.05 / 0.08 / 0.12 for every level:
                          ground truth better (scale100_D_zup p95 2.06 / 1.42 / 1.53%, the stretched
@@ -244,6 +250,7 @@ class RegistrationOptions:
     head_steps: int | None = 5
     head_max_distance: float = 0.12
     head_min_coverage: float = 0.3
+    head_unsure: tuple[float, float] | None = (0.1, 0.5)
 
     def __post_init__(self):
         if self.smoothness not in SMOOTHNESS_TERMS:
@@ -274,6 +281,12 @@ class RegistrationOptions:
             raise ValueError("rest_affine_fraction must be None (adaptive) or in [0, 1]")
         if not 0 <= self.head_min_coverage <= 1:
             raise ValueError("head_min_coverage must be in [0, 1]")
+        if self.head_unsure is not None:
+            low, high = self.head_unsure
+            if not 0 <= low < high <= 1:
+                raise ValueError("head_unsure must be None or (low, high) with 0 <= low < high <= 1, "
+                                 f"got {self.head_unsure}")
+            object.__setattr__(self, "head_unsure", (float(low), float(high)))
         if self.coarse_extent not in COARSE_EXTENTS:
             raise ValueError(f"coarse_extent must be one of {COARSE_EXTENTS}, got {self.coarse_extent!r}")
         if self.stretched_affine_regularization is not None and self.stretched_affine_regularization < 0:
@@ -326,6 +339,8 @@ class RegistrationResult:
     head_coverage       : fraction of the head level's vertices beyond the face that found a match
                           at the rest placement (:func:`_head_coverage`; 0 without a head level)
     head_fitted         : the coarse stage's stiff steps fitted the head level
+    head_choice         : when the coverage was unsure (``options.head_unsure``), the mean fit error
+                          (fraction of the face size) with and without the head: {"head", "face"}
     """
 
     dense: FloatArray
@@ -341,6 +356,7 @@ class RegistrationResult:
     rest_fraction: float = 1.0
     head_coverage: float = 0.0
     head_fitted: bool = False
+    head_choice: dict | None = None
 
 
 def landmark_confidence_weights(confidence, floor: float = 0.1) -> FloatArray:
@@ -1076,6 +1092,12 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     # the coarse stage fits the head level when there is one (the face read off it), else the face
     use_head = options.coarse_extent == "head" and getattr(template, "head", None) is not None
     head_coverage = _head_coverage(template, placement, index, options, face_size) if use_head else 0.0
+    unsure = options.head_unsure
+    if use_head and unsure is not None and unsure[0] <= head_coverage < unsure[1]:
+        clock.pause()
+        result = yield from _closer_of_head_and_face(index, target_landmarks, template, options, landmark_weights,
+                                                     face_size)
+        return replace(result, head_coverage=head_coverage, flipped_normals=flipped)
     use_head = use_head and head_coverage >= options.head_min_coverage
     level = template.head if use_head else coarse
     level_neutral = np.asarray(level.neutral, dtype=np.float64)
@@ -1153,6 +1175,25 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
                               face_size=face_size, flipped_normals=flipped, residual=residual,
                               rest_fraction=rest_fraction, head_coverage=head_coverage, head_fitted=use_head)
+
+
+def _closer_of_head_and_face(index, target_landmarks, template, options, landmark_weights, face_size: float):
+    """Both fits of an unsure head coverage, the head's and the face mask's, from the start (on the
+    already oriented ``index``); returns the one whose conformed template lies closer to the target
+    (mean over covered vertices), with the iterations and times of both."""
+    from faceapp.core.metrics import template_to_target_errors
+
+    fits = {}
+    for extent, forced in (("head", replace(options, head_min_coverage=0.0, head_unsure=None)),
+                           ("face", replace(options, coarse_extent="face", head_unsure=None))):
+        result = yield from register_iter(index, target_landmarks, template, forced, landmark_weights=landmark_weights)
+        errors, covered = template_to_target_errors(result.dense, index)
+        fits[extent] = (float(errors[covered].mean() if covered.any() else errors.mean()) / face_size, result)
+    kept = min(fits, key=lambda extent: fits[extent][0])
+    both = [result for _, result in fits.values()]
+    return replace(fits[kept][1], head_choice={extent: fit for extent, (fit, _) in fits.items()},
+                   iterations={k: sum(r.iterations[k] for r in both) for k in both[0].iterations},
+                   timings_s={k: sum(r.timings_s[k] for r in both) for k in both[0].timings_s})
 
 
 def register(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None,
