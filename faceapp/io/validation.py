@@ -55,6 +55,10 @@ def check_face_indices(path, face_vertices, face_offsets, n_vertices: int,
                                f"{n_vertices} vertices (indices 0..{n_vertices - 1}){others}")
 
 
+#: one of each kind of row :func:`check_finite` reports
+_SINGULAR = {"vertices": "vertex", "triangle corners": "triangle corner", "normals": "normal", "points": "point"}
+
+
 def check_finite(path, vertices: np.ndarray, what: str = "vertices") -> None:
     """Raise NonFiniteCoordinatesError saying how many rows of ``vertices`` are NaN, infinite or
     beyond MAX_COORDINATE (where squared distances overflow)."""
@@ -67,7 +71,7 @@ def check_finite(path, vertices: np.ndarray, what: str = "vertices") -> None:
     kind = f"absurdly large (beyond {MAX_COORDINATE:g})" if huge else "NaN or infinite"
     raise NonFiniteCoordinatesError(
         path, f"{len(bad)} of {len(vertices)} {what} have {kind} coordinates "
-              f"(first: {what[:-1] if what.endswith('s') else what} {int(bad[0])})")
+              f"(first: {_SINGULAR.get(what, what)} {int(bad[0])}, counting from 0)")
 
 
 def build_mesh(path, vertices, face_vertices=None, face_offsets=None,
