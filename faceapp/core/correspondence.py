@@ -22,6 +22,7 @@ from functools import cached_property
 
 import numpy as np
 
+from faceapp.core.geometry import kd_tree
 from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points, as_points, as_triangles
 
 #: samples of the surface index of a mesh (at least one per triangle)
@@ -63,14 +64,6 @@ class SurfaceMatches:
 
     def __len__(self) -> int:
         return len(self.points)
-
-
-def _KDTree(points):
-    """A pykdtree k-d tree of ``points`` ((n, 3) float64; its queries use every core through
-    OpenMP, and mark a neighbour missing within a bound by index ``n``, as scipy's do)."""
-    from pykdtree.kdtree import KDTree
-
-    return KDTree(np.ascontiguousarray(points, dtype=np.float64))
 
 
 def _unit(vectors: FloatArray) -> FloatArray:
@@ -191,7 +184,7 @@ class SurfaceIndex:
             self.vertex_normals = normals if normals is not None else point_cloud_normals(self.vertices, CLOUD_NEIGHBOURS)
             self.normals_estimated = normals is None
             self.face_normals = self.vertex_normals
-            self._tree = _KDTree(self.vertices)
+            self._tree = kd_tree(self.vertices)
             self.boundary_vertex = self._cloud_boundary()
             self.triangle_boundary_edge = np.zeros((0, 3), bool)
         else:
@@ -202,7 +195,7 @@ class SurfaceIndex:
             self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f)
             self._mark_boundary()
             points, self._sample_triangle = surface_samples(self.vertices, f, samples)
-            self._tree = _KDTree(points)
+            self._tree = kd_tree(points)
             corners = self.vertices[f]
             # one row per triangle: a corner and its two edges (one gather per query)
             self._corner_and_edges = np.ascontiguousarray(np.concatenate(

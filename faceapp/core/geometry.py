@@ -44,18 +44,25 @@ def vertex_normals(vertices, triangles) -> FloatArray:
     return normals / np.where(length > 0, length, 1.0)
 
 
+def kd_tree(points):
+    """A pykdtree k-d tree of ``points`` ((n, 3), kept as float64; query it with float64 points).
+    Its queries use every core through OpenMP and, like scipy's, mark a neighbour missing within
+    ``distance_upper_bound`` by index ``n``; indices come back as uint32."""
+    from pykdtree.kdtree import KDTree
+
+    return KDTree(np.ascontiguousarray(points, dtype=np.float64))
+
+
 def point_cloud_normals(points, neighbours: int = 16) -> FloatArray:
     """(m, 3) float: unit PCA normals of each point's ``neighbours`` nearest points.
 
     Oriented away from the cloud's centroid (right for a face or head seen from outside).
     """
-    from pykdtree.kdtree import KDTree
-
     p = np.ascontiguousarray(as_points(points), dtype=np.float64)
     if len(p) < 3:
         return np.tile([0.0, 0.0, 1.0], (len(p), 1))
     k = min(neighbours, len(p))
-    _, index = KDTree(p).query(p, k=k)
+    _, index = kd_tree(p).query(p, k=k)
     index = np.asarray(index, dtype=np.int64).reshape(len(p), k)
     local = p[index] - p[index].mean(axis=1, keepdims=True)                 # (m, k, 3)
     covariance = np.empty((len(p), 3, 3))
