@@ -167,12 +167,15 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
     # and no edge of either lip hangs across the opened mouth: near the corners the template's lip
     # triangles are about as near to either loop, and a vertex of the upper lip must not land on
     # one that moves with the jaw (measured before: 58 edges stretched 3x by jawOpen between the
-    # corners, 45 by mouthFunnel; now 9 and 1, all beside a corner)
+    # corners, 45 by mouthFunnel; now 0-3 and 0-1 beyond twice the corner radius. Between 1.5 and
+    # 2 corner radii the count moves between 9 and 19 with rounding-level changes of the fit:
+    # there the lips really meet and ICT's own jawOpen stretches the skin up to 24x)
+    away = _between_corners(cut.vertices[e].mean(axis=1), conformed, template.dense, "mouth", 2.0 * size)
     before = np.linalg.norm(cut.vertices[e[:, 0]] - cut.vertices[e[:, 1]], axis=1)
-    for shape, most in (("jawOpen", 15), ("mouthFunnel", 5)):
+    for shape, most in (("jawOpen", 6), ("mouthFunnel", 3)):
         d = opened.delta(shape)
         after = np.linalg.norm(cut.vertices[e[:, 0]] + d[e[:, 0]] - cut.vertices[e[:, 1]] - d[e[:, 1]], axis=1)
-        assert ((after > 3 * before) & middle).sum() <= most, shape
+        assert ((after > 3 * before) & away).sum() <= most, shape
 
 
 @pytest.mark.slow

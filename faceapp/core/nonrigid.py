@@ -24,7 +24,8 @@ for the vertex positions ``x`` (n, 3),
   triangle.
 
 Each iteration solves the normal equations ``(a W + b S + c B^T B) x = rhs`` (a sparse
-Cholesky factor from ``cholespy``). The factor is reused while the match set barely changes:
+LDL^T factor, :class:`faceapp.core.sparse_factor.RefactorableFactor`: a new match set refactors
+numerically in the same ordering). The factor is reused while the match set barely changes:
 then one correction step ``x += M_f^-1 (rhs - M x)`` (exact at convergence) replaces a new
 factorisation. The matrix is unitless, so nothing depends on the target's units; thresholds
 are fractions of the face size (the diagonal of the target landmarks' bounding box).
@@ -47,6 +48,7 @@ from faceapp.core.correspondence import SurfaceIndex, compatible_matches
 from faceapp.core.geometry import vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
+from faceapp.core.sparse_factor import RefactorableFactor
 from faceapp.core.types import FloatArray, as_finite_points
 
 COARSE_EXTENTS = ("head", "face")
@@ -591,34 +593,6 @@ def gaussian_curvature(vertices, triangles) -> FloatArray:
     return (2 * np.pi - angle_sum) / np.where(area > 0, area, np.inf)
 
 
-class _Factor:
-    """A sparse Cholesky factor (cholespy; scipy's sparse LU if cholespy is missing)."""
-
-    def __init__(self, matrix):
-        csc = matrix.tocsc()
-        csc.sort_indices()
-        self.n = csc.shape[0]
-        try:
-            from cholespy import CholeskySolverD, MatrixType
-
-            self._solver = CholeskySolverD(self.n, csc.indptr.astype(np.int32), csc.indices.astype(np.int32),
-                                           csc.data.astype(np.float64), MatrixType.CSC)
-            self._scipy = None
-        except ImportError:  # pragma: no cover - cholespy is a dependency
-            from scipy.sparse.linalg import factorized
-
-            self._solver = None
-            self._scipy = factorized(csc)
-
-    def solve(self, rhs: FloatArray) -> FloatArray:
-        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
-        if self._solver is not None:
-            out = np.zeros_like(rhs)
-            self._solver.solve(rhs, out)
-            return out
-        return np.stack([self._scipy(rhs[:, j]) for j in range(rhs.shape[1])], axis=1)
-
-
 # ---------------------------------------------------------------------- one level
 class _LevelFit:
     """The sparse pieces of one template level, built once per registration.
@@ -817,7 +791,7 @@ def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weigh
     matrix = (fit.smooth + landmark_weight * (rows.T @ rows) + sp.identity(fit.size) * 1e-9).tocsr()
     rhs = (fit.smooth_rhs(fit.rest) + 1e-9 * fit.rest_z
            + landmark_weight * (rows.T @ (fit.landmark_scale[:, None] * target_landmarks)))
-    return _Factor(matrix).solve(rhs)[:fit.n]
+    return RefactorableFactor(matrix).solve(rhs)[:fit.n]
 
 
 def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
@@ -874,7 +848,8 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             key = (b, c, m, step_index if release != 1.0 else 0)
             changed = (np.count_nonzero(w != factor_weights) / n) if factor_weights is not None else 1.0
             if factor is None or key != factor_key or changed > options.refactor_fraction:
-                factor, factor_key, factor_weights = _Factor(matrix), key, w
+                factor = RefactorableFactor(matrix) if factor is None else factor.refactor(matrix)
+                factor_key, factor_weights = key, w
                 z_new = factor.solve(rhs)
             else:
                 z_new = z + factor.solve(rhs - matrix @ z)

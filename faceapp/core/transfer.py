@@ -57,6 +57,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from faceapp.core.rigid import Similarity, affine_from_points, similarity_from_points
+from faceapp.core.sparse_factor import SparseFactor
 from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
 
 METHODS = ("copy", "paper", "localmap", "sumner")
@@ -99,48 +100,6 @@ class TransferOptions:
             raise ValueError("localmap_regularization must be >= 0")
         if self.localmap_prior not in LOCALMAP_PRIORS:
             raise ValueError(f"localmap_prior must be one of {LOCALMAP_PRIORS}, got {self.localmap_prior!r}")
-
-
-# ---------------------------------------------------------------------------------------------
-# sparse factorisation (one per target, many right-hand sides)
-
-
-class SparseFactor:
-    """A Cholesky factor of a sparse symmetric positive definite matrix, for many solves.
-
-    Uses cholespy (CHOLMOD-style supernodal Cholesky) when installed, else SciPy's SuperLU.
-    matrix : (n, n) sparse, symmetric positive definite
-    """
-
-    def __init__(self, matrix):
-        matrix = sp.coo_matrix(matrix)
-        if matrix.shape[0] != matrix.shape[1]:
-            raise ValueError(f"matrix must be square, got {matrix.shape}")
-        self.n = int(matrix.shape[0])
-        try:
-            import cholespy
-        except ImportError:  # pragma: no cover - cholespy is a dependency
-            from scipy.sparse.linalg import splu
-
-            self._lu = splu(matrix.tocsc())
-            self._chol = None
-        else:
-            lower = sp.tril(matrix).tocoo()
-            self._chol = cholespy.CholeskySolverD(
-                self.n, lower.row.astype(np.int32), lower.col.astype(np.int32),
-                np.ascontiguousarray(lower.data, dtype=np.float64), cholespy.MatrixType.COO)
-
-    def solve(self, rhs) -> FloatArray:
-        """(n, k) float: the solution for every column of ``rhs`` (n, k) (or (n,))."""
-        b = np.ascontiguousarray(rhs, dtype=np.float64)
-        if b.shape[0] != self.n:
-            raise ValueError(f"rhs must have {self.n} rows, got {b.shape}")
-        if self._chol is None:  # pragma: no cover
-            return self._lu.solve(b)
-        x = np.zeros_like(b)
-        if b.size:
-            self._chol.solve(b, x)
-        return x
 
 
 # ---------------------------------------------------------------------------------------------
