@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -212,3 +213,24 @@ def test_head_unsure_is_validated():
         with pytest.raises(ValueError, match="head_unsure"):
             RegistrationOptions(head_unsure=bad)
     assert RegistrationOptions(head_unsure=None).head_unsure is None
+
+
+@pytest.mark.slow
+def test_a_rounding_level_change_of_the_target_does_not_change_the_fit(template, shared_data):
+    """The fit is a continuous function of its input: the scan demosthenes moved by 1e-9 of its
+    size gives the same conformed template. (With the closest triangle's plane as the data
+    target, which jumps where the closest point crosses an edge, such a change moved vertices by
+    several % of face size and the mean fit error from 0.27 to 0.34%.)"""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+
+    mesh = load_mesh(next((shared_data / "targets" / "demosthenes").glob("*.obj"))).mesh
+    landmarks = read_landmarks(Path(__file__).parent / "data" / "landmarks" / "demosthenes.json",
+                               known_names=template.landmark_names)
+    size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    nudge = np.random.default_rng(0).normal(scale=1e-9 * size, size=mesh.vertices.shape)
+    nudged = dataclasses.replace(mesh, vertices=mesh.vertices + nudge)
+    first = run_registration(mesh, landmarks, None, template).result
+    second = run_registration(nudged, landmarks, None, template).result
+    moved = np.linalg.norm(first.dense - second.dense, axis=1).max() / first.face_size
+    assert moved < 1e-6

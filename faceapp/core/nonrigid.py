@@ -9,8 +9,8 @@ for the vertex positions ``x`` (n, 3),
     E = a * E_c + b * E_s + c * E_m
 
 - ``E_c`` resemble-point (data) term: ``sum_i w_i |x_i - p_i|^2`` where ``p_i`` is the vertex's
-  projection onto the tangent plane of its closest target point (point-to-plane, which keeps
-  one matrix for x, y and z); ``w_i`` is 1 for matches passing the filters (distance, normal
+  closest target surface point (on a point cloud: its projection onto the tangent plane of the
+  nearest point; :func:`_data_targets`), which keeps one matrix for x, y and z; ``w_i`` is 1 for matches passing the filters (distance, normal
   compatibility, not on the target's boundary, optional curvature agreement), else 0.
 - ``E_s`` smoothness, one of
   ``"bending"`` (default): ``|L (x - x_rest)|^2``, ``L`` the uniform graph Laplacian of the
@@ -794,6 +794,23 @@ def landmark_warp(fit: "_LevelFit", target_landmarks: FloatArray, landmark_weigh
     return RefactorableFactor(matrix).solve(rhs)[:fit.n]
 
 
+def _data_targets(x: FloatArray, matches, is_points: bool) -> tuple[FloatArray, FloatArray]:
+    """The data term's target of every vertex and its distance: (n, 3) and (n,) float.
+
+    On a mesh, the closest surface point itself: it moves continuously with ``x``. (The plane of
+    the closest triangle, used before, is the same point wherever the closest point is inside a
+    triangle, but jumps where it crosses an edge: rounding-level changes of a solve then moved the
+    mean fit error of real scans by up to half, suzanne 0.33 vs 0.49% of face size; now the
+    results agree to 1e-10. ADR 0003 round 6.)
+    On a cloud, the projection onto the nearest point's tangent plane, so the template can slide
+    between the samples.
+    """
+    if not is_points:
+        return matches.points, matches.distances
+    offset = np.einsum("ij,ij->i", x - matches.points, matches.face_normals)
+    return x - offset[:, None] * matches.face_normals, np.abs(offset)
+
+
 def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
                schedule, stage: str, options: RegistrationOptions, face_size: float, clock: _Clock,
                target_curvature=None, first_iteration: int = 0, no_data=None, release: float = 1.0):
@@ -837,9 +854,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             if no_data is not None:
                 keep &= ~no_data
             w = options.data_weight * keep.astype(np.float64)
-            plane = matches.face_normals
-            offset = np.einsum("ij,ij->i", x - matches.points, plane)
-            projected = x - offset[:, None] * plane
+            projected, offset = _data_targets(x, matches, index.is_points)
             rhs = (fit.pad_rows(w[:, None] * projected) + b * fit.smooth_rhs(x) + c * landmark_rhs
                    + m * fit.membrane_rest)
             diagonal = np.zeros(fit.size)
@@ -857,7 +872,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             move = float(np.sqrt(np.einsum("ij,ij->i", x_new - x, x_new - x).max()))
             x, z = x_new, z_new
             iteration += 1
-            residual = float(np.abs(offset[keep]).mean() / face_size) if keep.any() else float("inf")
+            residual = float(offset[keep].mean() / face_size) if keep.any() else float("inf")
             clock.pause()
             yield RegistrationStep(stage, iteration, x.copy(), residual, fit.level.name, float(keep.mean()))
             clock.resume(stage)
