@@ -181,11 +181,16 @@ class SurfaceIndex:
         if self.is_points:
             from faceapp.core.geometry import point_cloud_normals
 
-            self.vertex_normals = normals if normals is not None else point_cloud_normals(self.vertices, CLOUD_NEIGHBOURS)
+            self._tree = kd_tree(self.vertices)
+            # each point's nearest points (itself first): the normals' and the boundary's neighbours
+            k = min(CLOUD_NEIGHBOURS + 1, len(self.vertices))
+            distance, index = self._tree.query(self.vertices, k=k)
+            distance, index = distance.reshape(-1, k), np.asarray(index, dtype=np.int64).reshape(-1, k)
+            self.vertex_normals = normals if normals is not None else point_cloud_normals(
+                self.vertices, CLOUD_NEIGHBOURS, neighbour_index=index)
             self.normals_estimated = normals is None
             self.face_normals = self.vertex_normals
-            self._tree = kd_tree(self.vertices)
-            self.boundary_vertex = self._cloud_boundary()
+            self.boundary_vertex = self._cloud_boundary(distance, index)
             self.triangle_boundary_edge = np.zeros((0, 3), bool)
         else:
             from faceapp.core.geometry import triangle_normals, vertex_normals
@@ -245,12 +250,12 @@ class SurfaceIndex:
             boundary[f[on, b]] = True
         self.boundary_vertex = boundary
 
-    def _cloud_boundary(self) -> BoolArray:
+    def _cloud_boundary(self, distance: FloatArray, index: IntArray) -> BoolArray:
+        """(n,) bool: points off-centre among their neighbours (``distance``, ``index``: (n, k),
+        each point's nearest points, itself first)."""
         p = self.vertices
-        k = min(CLOUD_NEIGHBOURS + 1, len(p))
-        if k < 4:
+        if index.shape[1] < 4:
             return np.zeros(len(p), bool)
-        distance, index = self._tree.query(p, k=k)
         offset = p[index[:, 1:]].mean(axis=1) - p
         normal = self.vertex_normals
         offset -= np.einsum("ij,ij->i", offset, normal)[:, None] * normal

@@ -53,17 +53,20 @@ def kd_tree(points):
     return KDTree(np.ascontiguousarray(points, dtype=np.float64))
 
 
-def point_cloud_normals(points, neighbours: int = 16) -> FloatArray:
+def point_cloud_normals(points, neighbours: int = 16, neighbour_index=None) -> FloatArray:
     """(m, 3) float: unit PCA normals of each point's ``neighbours`` nearest points.
 
+    neighbour_index : (m, >= neighbours) int, each point's nearest points (itself first), when the
+                      caller has them already (None: queried here)
     Oriented away from the cloud's centroid (right for a face or head seen from outside).
     """
     p = np.ascontiguousarray(as_points(points), dtype=np.float64)
     if len(p) < 3:
         return np.tile([0.0, 0.0, 1.0], (len(p), 1))
     k = min(neighbours, len(p))
-    _, index = kd_tree(p).query(p, k=k)
-    index = np.asarray(index, dtype=np.int64).reshape(len(p), k)
+    if neighbour_index is None:
+        _, neighbour_index = kd_tree(p).query(p, k=k)
+    index = np.asarray(neighbour_index, dtype=np.int64).reshape(len(p), -1)[:, :k]
     local = p[index] - p[index].mean(axis=1, keepdims=True)                 # (m, k, 3)
     covariance = np.empty((len(p), 3, 3))
     for i in range(3):                                                       # six sums, not one einsum
