@@ -274,6 +274,39 @@ def test_propose_landmarks_runs_in_the_background_and_is_one_undo_step(qtbot, tm
         close_window(win)
 
 
+@pytest.mark.slow
+def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_data):
+    """brucewick's head coverage is unsure, so the fit runs twice (head, then face mask): the bar
+    rises once from 0 to 100 over both, and the label says which fit is running."""
+    win = MainWindow(recovery_dir=tmp_path / "recovery")
+    win.show()
+    QTest.qWaitForWindowExposed(win)
+    try:
+        assert win.open_file(next((shared_data / "targets" / "brucewick").glob("*.obj")))
+        assert win.load_landmarks(LANDMARKS / "brucewick.json")
+        win.select_step("fit")
+        panel = win.fit_panel
+        seen = []
+        timer = QTimer()
+        timer.setInterval(20)
+        timer.timeout.connect(lambda: seen.append((panel.progress.value(), panel.iteration_label.text())))
+        timer.start()
+        assert panel.run()
+        wait_until(lambda: not panel.running, timeout=300)
+        timer.stop()
+        values = [value for value, _ in seen]
+        assert all(b >= a for a, b in zip(values, values[1:])), "the progress went back"
+        labels = [label for _, label in seen]
+        first = [i for i, label in enumerate(labels) if label.startswith("fit 1 of 2 (whole head)")]
+        second = [i for i, label in enumerate(labels) if label.startswith("fit 2 of 2 (face mask)")]
+        assert first and second and max(first) < min(second)
+        assert values[first[-1]] <= 55 and 45 <= values[second[0]] < 100, "the bar should be near half at the switch"
+        assert panel.progress.value() == 100
+        assert set(win.project.results.report["registration"]["head_choice"]) == {"head", "face"}
+    finally:
+        close_window(win)
+
+
 # ---------------------------------------------------------------------------------- fit and after
 @pytest.fixture(scope="module")
 def fitted(qapp, tmp_path_factory, shared_data):

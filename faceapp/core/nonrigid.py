@@ -311,6 +311,9 @@ class RegistrationStep:
     residual  : mean distance of the matched vertices to the target, fraction of the face size
     level     : "coarse" or "dense"
     matched   : fraction of the level's vertices with an accepted match
+    fit       : (number, count, extent) when an unsure head coverage runs two fits one after the
+                other (``head_unsure``): this step's fit, counting from 0, of ``count``, and what
+                it fits ("head" or "face"); None for a single fit
     """
 
     stage: str
@@ -319,6 +322,7 @@ class RegistrationStep:
     residual: float
     level: str
     matched: float = 0.0
+    fit: tuple[int, int, str] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -978,15 +982,21 @@ def _carry(matrix, rest: FloatArray, fitted: FloatArray, fitted_rest: FloatArray
     return rest + matrix @ (fitted - fitted_rest)
 
 
-def _carried(steps, matrix, rest, fitted_rest, level_name: str):
-    """Re-yield a level fit's steps with its vertices carried to another level (:func:`_carry`),
-    so that observers see the face template while the head is fitted; returns the fit's result."""
+def _restepped(steps, change):
+    """Re-yield a fit's steps as ``change(step)``; returns the fit's result."""
     while True:
         try:
             step = next(steps)
         except StopIteration as done:
             return done.value
-        yield replace(step, vertices=_carry(matrix, rest, step.vertices, fitted_rest), level=level_name)
+        yield change(step)
+
+
+def _carried(steps, matrix, rest, fitted_rest, level_name: str):
+    """Re-yield a level fit's steps with its vertices carried to another level (:func:`_carry`),
+    so that observers see the face template while the head is fitted; returns the fit's result."""
+    return _restepped(steps, lambda step: replace(step, vertices=_carry(matrix, rest, step.vertices, fitted_rest),
+                                                  level=level_name))
 
 
 def register_iter(index: SurfaceIndex, target_landmarks, template, options: RegistrationOptions | None = None, *,
@@ -1174,9 +1184,11 @@ def _closer_of_head_and_face(index, target_landmarks, template, options, landmar
     from faceapp.core.metrics import template_to_target_errors
 
     fits = {}
-    for extent, forced in (("head", replace(options, head_min_coverage=0.0, head_unsure=None)),
-                           ("face", replace(options, coarse_extent="face", head_unsure=None))):
-        result = yield from register_iter(index, target_landmarks, template, forced, landmark_weights=landmark_weights)
+    extents = (("head", replace(options, head_min_coverage=0.0, head_unsure=None)),
+               ("face", replace(options, coarse_extent="face", head_unsure=None)))
+    for number, (extent, forced) in enumerate(extents):
+        steps = register_iter(index, target_landmarks, template, forced, landmark_weights=landmark_weights)
+        result = yield from _restepped(steps, lambda step: replace(step, fit=(number, len(extents), extent)))
         errors, covered = template_to_target_errors(result.dense, index)
         fits[extent] = (float(errors[covered].mean() if covered.any() else errors.mean()) / face_size, result)
     kept = min(fits, key=lambda extent: fits[extent][0])

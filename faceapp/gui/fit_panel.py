@@ -26,6 +26,8 @@ from faceapp.gui.workers import error_text, start_worker
 #: the viewport shows the deforming template at most this often (seconds): every iteration
 #: drawn would cost the fit more than its own computation under a software renderer
 STEP_DRAW_INTERVAL = 0.2
+#: what each of two fits of an unsure head coverage fits, as the iteration label says it
+FIT_EXTENT_NAMES = {"head": "whole head", "face": "face mask"}
 
 #: (option, label, minimum, maximum, step, decimals, tooltip) of the numeric option fields
 NUMBER_FIELDS = (
@@ -130,6 +132,7 @@ class FitPanel(QWidget):
         self.worker = None
         self.last_registration = self.last_results = None  # the last fit run here
         self.steps_seen = 0
+        self._fit_number, self._steps_in_fit, self._fit_progress = 0, 0, 0.0
         self.frames_drawn = 0
         self._pending_step = None
         self._last_draw = 0.0
@@ -365,6 +368,7 @@ class FitPanel(QWidget):
         window = self.window
         landmarks = self.project.landmark_set()
         self.steps_seen = self.frames_drawn = 0
+        self._fit_number, self._steps_in_fit, self._fit_progress = 0, 0, 0.0
         self._outcome = ""
         self._total = self.total_iterations()
         self.progress.setValue(0)
@@ -394,6 +398,11 @@ class FitPanel(QWidget):
         if self._stale():
             return
         self.steps_seen += 1
+        fit = step.fit or (0, 1, "")
+        if fit[0] != self._fit_number:           # a second fit (unsure head coverage) starts over
+            self._fit_number, self._steps_in_fit = fit[0], 0
+        self._steps_in_fit += 1
+        self._fit_progress = (fit[0] + min(1.0, self._steps_in_fit / self._total)) / fit[1]
         first = self._pending_step is None
         self._pending_step = step
         if first:  # draw only the newest step, at most every STEP_DRAW_INTERVAL
@@ -407,9 +416,13 @@ class FitPanel(QWidget):
         self._last_draw = time.perf_counter()
         self.window.scene.set_template_vertices(step.vertices, step.level)
         self.frames_drawn += 1
-        self.progress.setValue(min(99, int(100 * self.steps_seen / self._total)))
+        self.progress.setValue(min(99, int(100 * self._fit_progress)))
         residual = "" if step.residual != step.residual else f", residual {100 * step.residual:.3f}% of face size"
-        self.iteration_label.setText(f"{step.stage} ({step.level}) iteration {step.iteration}{residual}")
+        which = ""
+        if step.fit is not None:
+            number, count, extent = step.fit
+            which = f"fit {number + 1} of {count} ({FIT_EXTENT_NAMES.get(extent, extent)}): "
+        self.iteration_label.setText(f"{which}{step.stage} ({step.level}) iteration {step.iteration}{residual}")
 
     def _on_done(self, value) -> None:
         if self._stale():
