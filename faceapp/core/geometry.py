@@ -79,13 +79,26 @@ def point_cloud_normals(points, neighbours: int = 16, neighbour_index=None) -> F
     return normals
 
 
-def triangle_adjacency_edges(triangles) -> tuple[IntArray, IntArray]:
-    """Unique undirected edges of a triangle mesh and, per edge, how many triangles use it.
+def unique_pairs(pairs) -> tuple[IntArray, IntArray, IntArray]:
+    """The distinct rows of ``pairs`` ((m, 2) int >= 0), sorted, with how often each occurs and
+    which one every row is: ((e, 2) int, (e,) int, (m,) int).
 
-    triangles : (t, 3) int
-    returns   : ((e, 2) int sorted pairs, (e,) int counts)
+    The same as ``np.unique(pairs, axis=0, return_counts=True, return_inverse=True)``, through one
+    int64 key per row (several times faster than numpy's row-wise unique).
     """
+    p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    span = np.int64(p.max() + 1) if len(p) else np.int64(1)
+    keys, inverse, counts = np.unique(p[:, 0] * span + p[:, 1], return_inverse=True, return_counts=True)
+    return np.stack([keys // span, keys % span], axis=1), counts, inverse.ravel()
+
+
+def triangle_edge_pairs(triangles) -> IntArray:
+    """(3t, 2) int: every triangle's three edges as (low, high) vertex pairs, edge k of all the
+    triangles (corners k, k + 1) one block after the other."""
     f = np.asarray(triangles, dtype=np.int64)
-    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    edges, counts = np.unique(pairs, axis=0, return_counts=True)
-    return edges, counts
+    return np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+
+
+def triangle_edges(triangles) -> IntArray:
+    """(e, 2) int: the unique undirected edges of a triangle mesh, sorted (low, high) pairs."""
+    return unique_pairs(triangle_edge_pairs(triangles))[0]

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from faceapp.core.geometry import triangle_edge_pairs, triangle_edges, unique_pairs
 from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points, as_triangles
 
 #: a template vertex is on one lip/lid when the other one is this many times farther (geodesic)
@@ -328,16 +329,13 @@ class _TemplateSurface:
 
 def boundary_edge_flags(triangles) -> BoolArray:
     """(t, 3) bool: edge k of each triangle (corners k, k+1) is used by this triangle only."""
-    f = np.asarray(triangles, dtype=np.int64)
-    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, inverse, counts = np.unique(pairs, axis=0, return_inverse=True, return_counts=True)
-    return (counts[inverse.ravel()] == 1).reshape(3, -1).T.copy()
+    _, counts, inverse = unique_pairs(triangle_edge_pairs(triangles))
+    return (counts[inverse] == 1).reshape(3, -1).T.copy()
 
 
 def _edge_graph(vertices, triangles):
     """(n, n) csr: the template's edges weighted by their length."""
-    f = np.asarray(triangles)
-    pairs = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    pairs = triangle_edges(triangles)
     length = np.linalg.norm(vertices[pairs[:, 0]] - vertices[pairs[:, 1]], axis=1)
     n = len(vertices)
     return sp.csr_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n))

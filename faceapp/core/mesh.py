@@ -217,7 +217,9 @@ class Mesh:
         following[fo[1:] - 1] = fo[:-1]
         pairs = np.sort(np.stack([fv, fv[following]], axis=1), axis=1)
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        return np.unique(pairs, axis=0, return_counts=True)
+        from faceapp.core.geometry import unique_pairs
+
+        return unique_pairs(pairs)[:2]
 
     @cached_property
     def components(self) -> IntArray:

@@ -45,7 +45,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from faceapp.core.correspondence import SurfaceIndex, compatible_matches
-from faceapp.core.geometry import vertex_normals
+from faceapp.core.geometry import triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
 from faceapp.core.sparse_factor import RefactorableFactor
@@ -385,9 +385,7 @@ def edge_operator(triangles, n_vertices: int):
     """(e, n) sparse: ``(G x)_e = x_i - x_j`` for every unique edge (i, j) of the triangles."""
     import scipy.sparse as sp
 
-    f = np.asarray(triangles, dtype=np.int64)
-    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    pairs = np.unique(pairs, axis=0)
+    pairs = triangle_edges(triangles)
     e = len(pairs)
     rows = np.repeat(np.arange(e), 2)
     values = np.tile([1.0, -1.0], e)

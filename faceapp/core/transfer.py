@@ -56,6 +56,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from faceapp.core.geometry import triangle_edges
 from faceapp.core.rigid import Similarity, affine_from_points, similarity_from_points
 from faceapp.core.sparse_factor import SparseFactor
 from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
@@ -111,9 +112,7 @@ def directed_edges(triangles, n_vertices: int) -> IntArray:
 
     triangles : (t, 3) int
     """
-    f = as_triangles(triangles, n_vertices, "triangles")
-    pairs = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+    pairs = triangle_edges(as_triangles(triangles, n_vertices, "triangles"))
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     return np.concatenate([pairs, pairs[:, ::-1]])
 

@@ -124,8 +124,9 @@ class TemplateLevel:
 
         if opening not in self.openings:
             raise KeyError(f"unknown opening {opening!r} (mouth, eye_L, eye_R)")
-        t = self.triangles
-        pairs = np.unique(np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1), axis=0)
+        from faceapp.core.geometry import triangle_edges
+
+        pairs = triangle_edges(self.triangles)
         length = np.linalg.norm(self.neutral[pairs[:, 0]] - self.neutral[pairs[:, 1]], axis=1)
         n = self.n_vertices
         graph = coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
