@@ -95,7 +95,12 @@ class RegistrationOptions:
     max_distance       : matches farther than this fraction of the face size are dropped
     max_normal_angle   : matches whose normal differs by more (degrees) are dropped
     rigid_max_distance / rigid_max_normal_angle : the same filters during the rigid and affine stages
-    convergence        : a schedule step ends when no vertex moves more than this fraction of the face size
+    convergence        : a schedule step ends when the vertices move less than this fraction of the face
+                         size in one iteration ...
+    convergence_quantile : ... all but the fastest ``1 - convergence_quantile`` of them (1: every
+                         vertex, the rule before ADR 0003 round 6; 0.95 measured better on the ground
+                         truth, meshes 1.091 -> 1.067, and ends a fit's steps 25-30% sooner: a few
+                         vertices still sliding no longer hold every other one in a stiff step)
     refactor_fraction  : refactorise when more than this fraction of the match weights changed
     rigid_iterations   : scaled-ICP rounds on the surface (after the closed-form landmark fit)
     affine_iterations  : global affine rounds (0 skips the affine stage)
@@ -225,6 +230,7 @@ class RegistrationOptions:
     rigid_max_distance: float = 0.1
     rigid_max_normal_angle: float = 60.0
     convergence: float = 2e-4
+    convergence_quantile: float = 0.95
     refactor_fraction: float = 0.02
     rigid_iterations: int = 10
     affine_iterations: int = 3
@@ -293,6 +299,8 @@ class RegistrationOptions:
             raise ValueError(f"coarse_extent must be one of {COARSE_EXTENTS}, got {self.coarse_extent!r}")
         if self.stretched_affine_regularization is not None and self.stretched_affine_regularization < 0:
             raise ValueError("stretched_affine_regularization must be None or non-negative")
+        if not 0 < self.convergence_quantile <= 1:
+            raise ValueError(f"convergence_quantile must be in (0, 1], got {self.convergence_quantile}")
         if not 0 <= self.landmark_release <= 1:
             raise ValueError("landmark_release must be in [0, 1]")
         if self.boundary_rows not in ("one_sided", "curve"):
@@ -871,7 +879,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             else:
                 z_new = z + factor.solve(rhs - matrix @ z)
             x_new = z_new[:n]
-            move = float(np.sqrt(np.einsum("ij,ij->i", x_new - x, x_new - x).max()))
+            move = float(np.quantile(np.linalg.norm(x_new - x, axis=1), options.convergence_quantile))
             x, z = x_new, z_new
             iteration += 1
             residual = float(offset[keep].mean() / face_size) if keep.any() else float("inf")

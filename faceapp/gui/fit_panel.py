@@ -35,7 +35,7 @@ NUMBER_FIELDS = (
     ("bending_factor", "Bending factor", 0.0, 100.0, 0.5, 2, "the bending term's stiffness is this times the schedule's"),
     ("max_distance", "Max match distance", 0.001, 1.0, 0.005, 3, "matches farther than this fraction of the face size are dropped"),
     ("max_normal_angle", "Max normal angle", 1.0, 180.0, 5.0, 1, "matches whose normals differ by more (degrees) are dropped"),
-    ("convergence", "Convergence", 1e-6, 0.1, 1e-4, 6, "a schedule step ends when no vertex moves more than this fraction of the face size"),
+    ("convergence", "Convergence", 1e-6, 0.1, 1e-4, 6, "a schedule step ends when 95% of the vertices (convergence_quantile) move less than this fraction of the face size"),
     ("rigid_iterations", "Rigid iterations", 0, 100, 1, 0, "scaled-ICP rounds on the surface"),
     ("affine_iterations", "Affine iterations", 0, 100, 1, 0, "global affine rounds (0 skips the affine stage)"),
     ("affine_regularization", "Affine regularisation", 0.0, 10.0, 0.05, 3, "pull of the affine fit toward the similarity"),
