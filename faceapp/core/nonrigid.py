@@ -87,7 +87,10 @@ class RegistrationOptions:
                          coarse one starts much stiffer than SPEC's (1000 and 300 before its 20):
                          those first steps act as a smooth global warp toward landmarks and
                          surface, which measured better at the rim on the ground-truth faces
-                         (mean p95 over six cases 3.1% -> 2.5% of face size)
+                         (mean p95 over six cases 3.1% -> 2.5% of face size). Its landmark
+                         weight halves from the fourth step on (10, 5, 2.5, 2.5 in place of 20,
+                         10, 5, 5; ADR 0003 round 6): better in every ground-truth group, most
+                         with noisy landmarks (1.20 / 1.14 -> 1.11 / 1.11)
     smoothness         : "bending" (default), "membrane" or "edge_length" (the paper's term)
     bending_factor     : the bending term's stiffness is this times the schedule's (its rows are
                          second differences, smaller than the first differences of the others)
@@ -186,7 +189,7 @@ class RegistrationOptions:
                          its stretch (30% stretches measured 12-16%)
     landmark_warp      : the warp's landmark weight (against the smoothness at stiffness 1 in
                          :func:`landmark_warp`) is this times the last coarse step's landmark
-                         weight / stiffness (0: no warp): 20 x 5 = 100 with the default schedule,
+                         weight / stiffness (0: no warp): 20 x 2.5 = 50 with the default schedule,
                          nearly interpolating; a schedule that trusts the landmarks less (the
                          landmark proposal's fit) warps less, one that ignores them not at all.
                          Only landmarks of full weight (``landmark_weights`` >= 1: placed or
@@ -219,8 +222,8 @@ class RegistrationOptions:
                          ground-truth landmarks carry no confidence)
     """
 
-    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 20, 10),
-                                                          (5, 10, 10), (2, 5, 10), (1, 5, 15))
+    coarse_schedule: tuple[ScheduleStep, ...] = _schedule((1000, 60, 10), (300, 60, 10), (100, 40, 10), (20, 10, 10),
+                                                          (5, 5, 10), (2, 2.5, 10), (1, 2.5, 15))
     dense_schedule: tuple[ScheduleStep, ...] = _schedule((2, 5, 6), (1, 5, 10))
     smoothness: str = "bending"
     bending_factor: float = 3.0
