@@ -26,6 +26,11 @@ from faceapp.gui.workers import error_text, start_worker
 #: the viewport shows the deforming template at most this often (seconds): every iteration
 #: drawn would cost the fit more than its own computation under a software renderer
 STEP_DRAW_INTERVAL = 0.2
+#: ... and at most this share of the fit's time goes to drawing it: a frame that took longer to
+#: draw (a large target under a software renderer) spaces the next ones out. Measured on nefertiti
+#: (50k vertices, llvmpipe): every 0.2 s, 17 frames, the fit 4.5 s; every 0.5 s, 6 frames, 3.4 s;
+#: not drawn, 2.7 s
+STEP_DRAW_SHARE = 0.25
 #: what each of two fits of an unsure head coverage fits, as the iteration label says it
 FIT_EXTENT_NAMES = {"head": "whole head", "face": "face mask"}
 
@@ -136,6 +141,7 @@ class FitPanel(QWidget):
         self.frames_drawn = 0
         self._pending_step = None
         self._last_draw = 0.0
+        self._draw_seconds = 0.0                              # how long the last frame took to draw
         self._loading = False
         self._editing = False
         self._outcome = ""  # how the last run ended when it did not finish ("Cancelled...")
@@ -405,8 +411,9 @@ class FitPanel(QWidget):
         self._fit_progress = (fit[0] + min(1.0, self._steps_in_fit / self._total)) / fit[1]
         first = self._pending_step is None
         self._pending_step = step
-        if first:  # draw only the newest step, at most every STEP_DRAW_INTERVAL
-            wait = STEP_DRAW_INTERVAL - (time.perf_counter() - self._last_draw)
+        if first:  # draw only the newest step, at most every STEP_DRAW_INTERVAL (or STEP_DRAW_SHARE)
+            interval = max(STEP_DRAW_INTERVAL, self._draw_seconds / STEP_DRAW_SHARE)
+            wait = interval - (time.perf_counter() - self._last_draw)
             QTimer.singleShot(max(0, int(1000 * wait)), self._draw_pending)
 
     def _draw_pending(self) -> None:
@@ -415,6 +422,7 @@ class FitPanel(QWidget):
             return
         self._last_draw = time.perf_counter()
         self.window.scene.set_template_vertices(step.vertices, step.level)
+        self._draw_seconds = time.perf_counter() - self._last_draw
         self.frames_drawn += 1
         self.progress.setValue(min(99, int(100 * self._fit_progress)))
         residual = "" if step.residual != step.residual else f", residual {100 * step.residual:.3f}% of face size"
