@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from faceapp.errors import RegistrationError
+from faceapp.io.project import options_to_json
 
 REPORT_NAME = "report.json"
 REPORT_FORMAT = "faceapp-registration-report"
@@ -286,18 +287,11 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "similarity_scale": result.similarity.scale,
             "affine_stretches": [float(s) / result.similarity.scale for s in result.affine.singular_values],
             "rest_affine_fraction": float(result.rest_fraction),
-            "options": _options_json(options),
+            "options": options_to_json(options),
         },
         "timings_s": timings,
     }
     return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report)
-
-
-def _options_json(options) -> dict:
-    out = asdict(options)
-    for key in ("coarse_schedule", "dense_schedule"):
-        out[key] = [[s["stiffness"], s["landmark_weight"], s["max_iterations"]] for s in out[key]]
-    return out
 
 
 def run_registration(target, landmarks, options=None, template=None, on_step=None, **kwargs) -> TargetRegistration:
