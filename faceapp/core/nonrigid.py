@@ -10,8 +10,9 @@ for the vertex positions ``x`` (n, 3),
 
 - ``E_c`` resemble-point (data) term: ``sum_i w_i |x_i - p_i|^2`` where ``p_i`` is the vertex's
   closest target surface point (on a point cloud: its projection onto the tangent plane of the
-  nearest point; :func:`_data_targets`), which keeps one matrix for x, y and z; ``w_i`` is 1 for matches passing the filters (distance, normal
-  compatibility, not on the target's boundary, optional curvature agreement), else 0.
+  nearest point; :func:`_data_targets`), which keeps one matrix for x, y and z; ``w_i`` is 1
+  for matches passing the filters (distance, normal compatibility, not on the target's
+  boundary, optional curvature agreement), else 0.
 - ``E_s`` smoothness, one of
   ``"bending"`` (default): ``|L (x - x_rest)|^2``, ``L`` the uniform graph Laplacian of the
   template and ``x_rest`` the affinely placed template warped onto the landmarks (option
