@@ -29,6 +29,12 @@ def test_flipped_triangles_counts_folds_not_motion():
     fold[centre, :2] = [2.5, 2.5]
     counts = quality.flipped_triangles(vertices, np.stack([still, lifted, fold]), triangles)
     assert counts[0] == 0 and counts[1] == 0 and counts[2] > 0
+    # the same pass also counts among some triangles: those around the fold, then the others
+    around = (triangles == centre).any(axis=1)
+    for subset, expected in ((around, counts), (~around, np.zeros(3))):
+        total, among = quality.flipped_triangles(vertices, np.stack([still, lifted, fold]), triangles, within=subset)
+        np.testing.assert_array_equal(total, counts)
+        np.testing.assert_array_equal(among, expected)
 
 
 def test_flipped_triangles_ignores_slivers():

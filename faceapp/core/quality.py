@@ -31,7 +31,7 @@ def _batch(deviations, n: int) -> FloatArray:
 SLIVER_AREA = 0.01
 
 
-def flipped_triangles(neutral, deviations, triangles, chunk: int = 8) -> IntArray:
+def flipped_triangles(neutral, deviations, triangles, chunk: int = 8, within=None):
     """(s,) int: per shape, triangles whose normal turns by more than 90 degrees.
 
     Slivers (neutral area below :data:`SLIVER_AREA` of the median, as decimated scans have by
@@ -41,22 +41,25 @@ def flipped_triangles(neutral, deviations, triangles, chunk: int = 8) -> IntArra
     neutral    : (n, 3) float
     deviations : (s, n, 3) or (n, 3) float
     triangles  : (t, 3) int
+    within     : (t,) bool, optional: then returns ((s,) all, (s,) among these triangles), one pass
     """
     v = as_finite_points(neutral, "neutral")
     f = as_triangles(triangles, len(v), "triangles")
     d = _batch(deviations, len(v))
-    if len(f) == 0:
-        return np.zeros(len(d), np.int64)
-    before = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    area = np.linalg.norm(before, axis=1)
-    keep = area >= SLIVER_AREA * np.median(area)
-    f, before = f[keep], before[keep]
-    counts = np.zeros(len(d), np.int64)
-    for start in range(0, len(d), chunk):
-        p = v[None] + d[start:start + chunk]
-        after = np.cross(p[:, f[:, 1]] - p[:, f[:, 0]], p[:, f[:, 2]] - p[:, f[:, 0]])
-        counts[start:start + chunk] = (np.einsum("td,std->st", before, after) < 0).sum(axis=1)
-    return counts
+    subset = np.ones(len(f), bool) if within is None else np.asarray(within, dtype=bool).reshape(len(f))
+    counts, counts_within = np.zeros(len(d), np.int64), np.zeros(len(d), np.int64)
+    if len(f):
+        before = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        area = np.linalg.norm(before, axis=1)
+        keep = area >= SLIVER_AREA * np.median(area)
+        f, before, subset = f[keep], before[keep], subset[keep]
+        for start in range(0, len(d), chunk):
+            p = v[None] + d[start:start + chunk]
+            after = np.cross(p[:, f[:, 1]] - p[:, f[:, 0]], p[:, f[:, 2]] - p[:, f[:, 0]])
+            turned = np.einsum("td,std->st", before, after) < 0
+            counts[start:start + chunk] = turned.sum(axis=1)
+            counts_within[start:start + chunk] = turned[:, subset].sum(axis=1)
+    return counts if within is None else (counts, counts_within)
 
 
 def largest_displacement_outside(deviations, on_face, face_size: float) -> FloatArray:

@@ -344,9 +344,9 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
         on_face = flipped
         report["flipped_triangles_on"] = "conformed template"
     else:
-        flipped = quality.flipped_triangles(target.vertices, deltas, target.triangles)
-        face_triangles = target.triangles[result.movement.on_face[target.triangles].all(axis=1)]
-        on_face = quality.flipped_triangles(target.vertices, deltas, face_triangles)
+        on_face_triangle = result.movement.on_face[target.triangles].all(axis=1)
+        flipped, on_face = quality.flipped_triangles(target.vertices, deltas, target.triangles,
+                                                     within=on_face_triangle)
         report["flipped_triangles_on"] = "target"
     report["flipped_triangles"] = {
         "total": int(flipped.sum()), "shapes_with_flips": int((flipped > 0).sum()),
