@@ -306,3 +306,27 @@ def test_the_fit_parameters_choose_the_head_or_the_face_mask(window, qtbot):
     with DialogAnswer(QMessageBox.StandardButton.Discard) as answers:
         window.close()
     assert answers.texts and "unsaved changes" in answers.texts[0]
+
+
+def test_every_numeric_fit_parameter_edits_its_option_and_resets(window, qtbot):
+    """Each number field of the fit panel (typed in, as a user does) becomes the option of its
+    name; "Reset to defaults" brings every one back."""
+    from faceapp.core.nonrigid import RegistrationOptions
+    from faceapp.gui.fit_panel import NUMBER_FIELDS
+
+    panel = window.fit_panel
+    defaults = RegistrationOptions()
+    for name, _label, low, high, _step, decimals, _tip in NUMBER_FIELDS:
+        box = panel.numbers[name]
+        assert box.value() == pytest.approx(getattr(defaults, name))
+        wanted = high if decimals == 0 else round(low + 0.75 * (high - low), decimals)
+        box.selectAll()
+        qtbot.keyClicks(box, f"{wanted:.{decimals}f}" if decimals else str(int(wanted)))
+        box.editingFinished.emit()
+        assert getattr(window.project.options, name) == pytest.approx(wanted), name
+    panel.reset_options()
+    for name, *_ in NUMBER_FIELDS:
+        assert getattr(window.project.options, name) == pytest.approx(getattr(defaults, name))
+        assert panel.numbers[name].value() == pytest.approx(getattr(defaults, name))
+    with DialogAnswer(QMessageBox.StandardButton.Discard):
+        window.close()
