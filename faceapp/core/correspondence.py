@@ -6,9 +6,10 @@ barycentric grid, ``m`` growing with its area, at least its centroid) into a
 ``pykdtree`` k-d tree (multi-threaded: twice as fast here as scipy's ``cKDTree``); a query
 takes the triangles of the ``k`` nearest samples as candidates and projects exactly onto each
 distinct one (:func:`closest_barycentric`). This is exact on meshes of any density: a sparse
-468-vertex mask gets many samples per triangle, a 1M-vertex scan one per triangle. A point cloud is indexed by its points, with PCA normals
-(:func:`faceapp.core.geometry.point_cloud_normals`) unless the file gives normals, and an
-estimated boundary (points whose neighbourhood lies to one side).
+468-vertex mask gets many samples per triangle, a 1M-vertex scan one per triangle. A point
+cloud is indexed by its points, with PCA normals (:func:`faceapp.core.geometry.point_cloud_normals`)
+unless the file gives normals, and an estimated boundary (points whose neighbourhood lies to
+one side).
 
 Matches that land on the target's open boundary (a mesh's boundary edges, a cloud's estimated
 rim) are flagged ``on_boundary``: a template vertex beyond the edge of a scan would otherwise

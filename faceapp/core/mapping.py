@@ -528,14 +528,13 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
             none = np.zeros(0, np.int64)
             widened = {}
             for name, tris in wide.items():     # the triangles a vertex of the *other* side avoids
-                opening, side = name.rsplit("_", 1)
-                moves_like_other = moving.get(f"{opening}_{'lower' if side == 'upper' else 'upper'}", none)
+                moves_like_other = moving.get(_other_side(name), none)
                 widened[name] = np.setdiff1d(np.union1d(tris, moving.get(name, none)), moves_like_other)
             wide = widened
         centroids = q[f].mean(axis=1)
         for name, members in sides.items():
-            opening, side = name.rsplit("_", 1)
-            other_name = f"{opening}_{'lower' if side == 'upper' else 'upper'}"
+            opening = name.rsplit("_", 1)[0]
+            other_name = _other_side(name)
             if other_name not in regions or len(members) == 0:
                 continue
             known = np.isin(members, np.asarray((target_sides or {}).get(name, []), dtype=np.int64))
@@ -572,6 +571,12 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     keep = vals != 0
     weights = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n_target, len(q)))
     return MovementMap(weights, tri, bary, dist, landed, on_face, falloff, f, sides, float(face_size))
+
+
+def _other_side(name: str) -> str:
+    """The other side of an opening's side: "mouth_upper" <-> "mouth_lower"."""
+    opening, side = name.rsplit("_", 1)
+    return f"{opening}_{'lower' if side == 'upper' else 'upper'}"
 
 
 def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:
