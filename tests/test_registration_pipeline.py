@@ -234,3 +234,28 @@ def test_a_rounding_level_change_of_the_target_does_not_change_the_fit(template,
     second = run_registration(nudged, landmarks, None, template).result
     moved = np.linalg.norm(first.dense - second.dense, axis=1).max() / first.face_size
     assert moved < 1e-6
+
+
+@pytest.mark.slow
+def test_a_bust_chest_far_below_the_face_is_no_target_to_template_error(template, shared_data):
+    """demosthenes is a bust: its chest lies up to 1.3 face sizes below the face. Chest points are
+    nearest to interior edges of the template's bearded underside (a ridge seen from afar), not
+    to its rim, so the boundary test alone counted them: a target-to-template mean of 12.7% of
+    face size for a good fit. Only target points within the registration's reach count."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+
+    mesh = load_mesh(next((shared_data / "targets" / "demosthenes").glob("*.obj"))).mesh
+    landmarks = read_landmarks(Path(__file__).parent / "data" / "landmarks" / "demosthenes.json",
+                               known_names=template.landmark_names)
+    reg = run_registration(mesh, landmarks, None, template)
+    size = reg.result.face_size
+    reverse = reg.report["registration"]["fit_error_target_to_template"]
+    assert reverse["mean"] < 0.005 and reverse["p95"] < 0.02
+    assert reg.target_errors.shape == reg.target_covered.shape == (mesh.n_vertices,)
+    reach = reg.report["registration"]["options"]["max_distance"] * size
+    assert reg.target_errors[reg.target_covered].max() <= reach
+    # what the boundary test alone counts: the chest points, far off
+    errors, interior = metrics.target_to_template_errors(mesh.vertices, reg.result.dense, template.dense.triangles)
+    assert np.count_nonzero(interior & (errors > 0.5 * size)) > 100
+    assert np.array_equal(reg.target_covered, interior & (errors <= reach))

@@ -53,22 +53,27 @@ def template_to_target_errors(vertices, target_index) -> tuple[FloatArray, BoolA
     return errors, ~matches.on_boundary
 
 
-def target_to_template_errors(target_points, vertices, triangles) -> tuple[FloatArray, BoolArray]:
+def target_to_template_errors(target_points, vertices, triangles,
+                              reach: float = np.inf) -> tuple[FloatArray, BoolArray]:
     """Distance of every target point to the conformed template surface, and which are covered.
 
     A target point is *covered* when its closest template point is not on the template's open
-    boundary (rim, mouth, eyes): the target may extend far beyond the face (head, neck), and
-    those points are no fitting error. Summaries should use the covered points only.
+    boundary (rim, mouth, eyes) and lies within ``reach``: the target may extend far beyond the
+    face (head, neck, a bust's chest), and those points are no fitting error. A point far below
+    the chin can have its closest template point on an interior edge of the template (a ridge
+    seen from afar), so the boundary test alone counts it; ``reach`` (the registration's longest
+    accepted match) leaves it out. Summaries should use the covered points only.
 
     target_points : (m, 3) float
     vertices      : (n, 3) float conformed template; triangles (t, 3) int
+    reach         : longest distance (target units) at which a target point counts as covered
     returns       : ((m,) float distances, (m,) bool covered)
     """
     from faceapp.core.correspondence import SurfaceIndex
 
     index = SurfaceIndex(vertices, triangles)
     matches = index.closest(as_finite_points(target_points, "target points"))
-    return matches.distances, ~matches.on_boundary
+    return matches.distances, ~matches.on_boundary & (matches.distances <= reach)
 
 
 def landmark_residuals(landmark_positions, target_landmarks, size: float | None = None) -> FloatArray:

@@ -1,7 +1,7 @@
 """The Fit step: the registration's parameters, Run and Cancel, and the template deforming live.
 
 The registration is :func:`faceapp.pipeline.register.register_target` (what ``faceapp
-register`` runs), a generator driven in a worker thread (:func:`fit_job`): every iteration's
+register`` runs), a generator driven in a worker thread: every iteration's
 vertices arrive on the GUI thread and are written into the template overlay, so the viewport
 shows the template fitting itself to the target iteration by iteration while the window stays
 responsive. Cancel stops it at the next iteration. The parameter widgets edit the project's
@@ -48,25 +48,7 @@ NUMBER_FIELDS = (
 )
 
 
-def fit_job(target, landmarks, options, template):
-    """Registration of ``target`` (pipeline Target) as a generator for a worker thread.
-
-    Yields every :class:`faceapp.core.nonrigid.RegistrationStep`; returns
-    (TargetRegistration, target errors (N,) or None, target covered (N,) or None): the
-    per-vertex distance of the target to the conformed template, for the colour map.
-    """
-    from faceapp.core.metrics import target_to_template_errors
-    from faceapp.pipeline.register import register_target
-
-    registration = yield from register_target(target, landmarks, options, template)
-    mesh = target.mesh
-    if mesh.is_points:
-        return registration, None, None
-    errors, covered = target_to_template_errors(mesh.vertices, registration.result.dense, template.dense.triangles)
-    return registration, errors, covered
-
-
-def results_of(registration, target_errors, target_covered):
+def results_of(registration):
     """The session's FitResults of a finished TargetRegistration."""
     from faceapp.session.project import FitResults
 
@@ -74,7 +56,8 @@ def results_of(registration, target_errors, target_covered):
     return FitResults(conformed=np.asarray(result.dense), conformed_coarse=np.asarray(result.coarse),
                       template_errors=np.asarray(registration.template_errors),
                       covered=np.asarray(registration.covered), face_size=float(result.face_size),
-                      target_errors=target_errors, target_covered=target_covered, report=registration.report)
+                      target_errors=registration.target_errors, target_covered=registration.target_covered,
+                      report=registration.report)
 
 
 class ScheduleTable(QTableWidget):
@@ -382,7 +365,9 @@ class FitPanel(QWidget):
         self.status.setText("Fitting... (Cancel stops at the next iteration)")
         self.summary.setText("")
         window.set_template_mode("overlay")
-        self.worker = start_worker(fit_job, window.target, landmarks, self.project.options, window.template,
+        from faceapp.pipeline.register import register_target
+
+        self.worker = start_worker(register_target, window.target, landmarks, self.project.options, window.template,
                                    on_yield=self._on_step, on_return=self._on_done, on_error=self._on_error,
                                    on_abort=self._on_abort, on_finish=self._on_finish)
         self._job_target = window.target
@@ -436,9 +421,9 @@ class FitPanel(QWidget):
     def _on_done(self, value) -> None:
         if self._stale():
             return
-        registration, target_errors, target_covered = value
+        registration = value
         self._pending_step = None
-        results = results_of(registration, target_errors, target_covered)
+        results = results_of(registration)
         self.last_registration, self.last_results = registration, results
         self.project.set_results(results)
         self.progress.setValue(100)

@@ -78,12 +78,17 @@ class TargetRegistration:
                        (target units; for a point cloud, to the plane of its nearest point)
     covered          : (n_dense,) bool   the vertex's closest target point is not on the target's boundary
     report           : the JSON-ready report (what report.json holds)
+    target_errors    : (N,) float  distance of every target vertex to the conformed template, or
+                       None for a point cloud (:func:`faceapp.core.metrics.target_to_template_errors`)
+    target_covered   : (N,) bool   the target vertex is part of the fitted face (or None)
     """
 
     result: object
     template_errors: np.ndarray
     covered: np.ndarray
     report: dict = field(default_factory=dict)
+    target_errors: np.ndarray | None = None
+    target_covered: np.ndarray | None = None
 
     @property
     def status(self) -> str:
@@ -221,9 +226,10 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     errors, covered = template_to_target(result.dense, index)
     coverage = float(covered.mean())
     fit = metrics.error_summary(errors[covered] if covered.any() else errors, size)
-    reverse = None
+    reverse = back = back_covered = None
     if not mesh.is_points:
-        back, back_covered = metrics.target_to_template_errors(mesh.vertices, result.dense, template.dense.triangles)
+        back, back_covered = metrics.target_to_template_errors(mesh.vertices, result.dense, template.dense.triangles,
+                                                               reach=options.max_distance * size)
         if back_covered.any():
             reverse = metrics.error_summary(back[back_covered], size)
     flipped = metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles)
@@ -291,7 +297,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         },
         "timings_s": timings,
     }
-    return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report)
+    return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report,
+                              target_errors=back, target_covered=back_covered)
 
 
 def run_registration(target, landmarks, options=None, template=None, on_step=None, **kwargs) -> TargetRegistration:
