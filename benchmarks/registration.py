@@ -185,7 +185,7 @@ def run_shared(template, options):
         r = reg.report["registration"]
         t = reg.report["timings_s"]
         rows.append({"kind": "shared", "case": folder.name, "method": "faceapp", "fit": r["fit_error"],
-                     "flipped": r["flipped_triangles"], "status": r["status"], "t_index": t["index"],
+                     "back": r["fit_error_target_to_template"], "flipped": r["flipped_triangles"], "status": r["status"], "t_index": t["index"],
                      "t_rigid": t["rigid"], "t_coarse": t["nonrigid_coarse"], "t_dense": t["nonrigid_dense"],
                      "t_total": t["index"] + t["rigid"] + t["nonrigid_coarse"] + t["nonrigid_dense"],
                      "vertices": loaded.mesh.n_vertices})
@@ -213,10 +213,12 @@ def print_table(rows) -> None:
               f"{_pct(corr.get('p95')):>8s} {_pct(corr.get('inner_p95')):>9s} {_pct(fit.get('mean')):>8s} {_pct(fit.get('p95')):>7s} "
               f"{_pct(fit.get('max')):>7s} {r.get('flipped', '-'):>4} {r.get('flipped_truth', '-'):>4} {sec('t_index')} {sec('t_rigid')} "
               f"{sec('t_coarse')} {sec('t_dense')} {sec('t_total')}"
-              + (f"  {r['status']}" if "status" in r else ""))
+              + (f"  {r['status']}" if "status" in r else "")
+              + (f"  target->template mean {_pct(r['back']['mean'])} p95 {_pct(r['back']['p95'])}" if r.get("back") else ""))
     print("errors in % of face size (diagonal of the 44 landmarks' bounding box); times in seconds; "
           "flip: flipped triangles of the result, true: of the true positions (some ICT identities fold one); "
-          f"inner p95: over the template vertices at least {INNER_RINGS} edge rings from its outer rim")
+          f"inner p95: over the template vertices at least {INNER_RINGS} edge rings from its outer rim; "
+          "target->template: the target's vertices within the fit's reach, to the conformed template")
 
 
 def main(argv=None) -> int:

@@ -26,6 +26,13 @@ in cm, to every identity), so it is exact where the default is off by the face's
 difference (faces C and E): it is not the default's accuracy, and it needs the units, which a
 user's scan rarely states.
 
+Head frame: every method first moves the source into the target's frame with the similarity
+of the two neutrals. The ground truth adds ICT's expressions in ICT's own head frame, and an
+identity's shape tilts that fit by degrees (the last table: the angle between the similarity's
+rotation and the case's true one, and their scale ratio). ``oracle-frame`` is not a method: the
+source deviations carried by the case's true linear map, which no input gives; what is left of
+its error is correspondence and mapping.
+
 Correspondence is perfect (the true conformed template) unless ``--registration`` runs the real
 registration first (slower; what a user gets). Usage::
 
@@ -64,7 +71,11 @@ METHOD_VARIANTS = {
     "localmap-l100": ("localmap", TransferOptions(localmap_regularization=100.0)),
 }
 METHOD_VARIANTS.update({f"{label}-abs": value for label, value in list(METHOD_VARIANTS.items())})
-DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int", "copy-abs", "localmap-abs")
+#: not a method: the source deviations carried by the case's *true* linear map (its rotation, unit
+#: scale and stretch), which no input gives; what copying would score if the target's head frame
+#: and expression size were known exactly (the rest is correspondence and mapping error)
+ORACLE = "oracle-frame"
+DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int", "copy-abs", "localmap-abs", ORACLE)
 
 
 def expression_scale_of(label: str, case_name: str):
@@ -154,6 +165,17 @@ def blink_remaining(conformed, deviations, level, shape_names) -> float:
     return float(np.mean(out))
 
 
+def frame_error(source_neutral, conformed, linear) -> tuple[float, float]:
+    """(degrees, ratio): angle between the rotation of the similarity ``source_neutral -> conformed``
+    and the rotation of the case's true linear map (3, 3), and the ratio of their scales."""
+    from faceapp.core.rigid import similarity_from_points
+
+    similarity = similarity_from_points(source_neutral, conformed)
+    u, singular, vt = np.linalg.svd(linear)
+    cosine = (np.trace(np.asarray(similarity.rotation) @ (u @ vt).T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))), similarity.scale / float(np.cbrt(np.prod(singular)))
+
+
 def conformed_of(case, template, registration: bool) -> tuple[np.ndarray, float]:
     if not registration:
         return case.true_positions["dense"], 0.0
@@ -199,7 +221,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="the quick subset of cases")
     parser.add_argument("--registration", action="store_true", help="through the real registration")
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                        help=f"comma separated among {', '.join(METHOD_VARIANTS)}")
+                        help=f"comma separated among {', '.join(METHOD_VARIANTS)}, {ORACLE}")
     parser.add_argument("--cases", default=None, help="comma separated case names (default all)")
     parser.add_argument("--timing", action="store_true",
                         help="only time 55 shapes transferred and mapped onto the 50k-vertex case (best of 3)")
@@ -213,7 +235,7 @@ def main(argv=None) -> int:
     source = np.asarray(level.deviations, dtype=np.float64)
     ict = ict_shape_deviations(names)
     case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
-    rows = []
+    rows, frames = [], {}
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
           f"{'blink':>6s} {'closed':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}", flush=True)
     for case_name in case_names:
@@ -224,12 +246,17 @@ def main(argv=None) -> int:
         movement = mesh_movement_map(case.mesh, conformed, level.triangles, opening_sides=level.opening_sides,
                                      template_neutral=level.neutral, face_size=case.face_size)
         map_seconds = time.perf_counter() - started
+        frames[case_name] = frame_error(level.neutral, conformed, case.transform[:3, :3])
         for label in methods:
-            method, options = METHOD_VARIANTS[label]
-            transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options,
-                                        expression_scale_of(label, case_name))
             t0 = time.perf_counter()
-            deviations = transfer.apply(source)
+            if label == ORACLE:
+                deviations = truth.template.copy()
+            else:
+                method, options = METHOD_VARIANTS[label]
+                transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options,
+                                            expression_scale_of(label, case_name))
+                t0 = time.perf_counter()
+                deviations = transfer.apply(source)
             per_shape = (time.perf_counter() - t0) / len(names)
             rel_tpl = relative_errors(deviations, truth.template)[0]
             mapped = movement.apply(deviations)[:, truth.face]
@@ -270,6 +297,11 @@ def main(argv=None) -> int:
             sel = [r["rel_map"] for r in rows if r["method"] == label and gt.CASES[r["case"]][0] == face]
             cells.append(f"{np.mean(sel):7.4f}" if sel else f"{'-':>7s}")
         print(f"{label:14s} " + " ".join(cells))
+    print()
+    print("head frame: the transfer's similarity (source neutral -> conformed template) against the case's "
+          "true rotation and size")
+    for case_name, (degrees, scale) in frames.items():
+        print(f"{case_name:24s} rotation off by {degrees:5.2f} deg, size ratio {scale:6.3f}")
     return 0
 
 
