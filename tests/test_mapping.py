@@ -55,6 +55,9 @@ def test_target_equal_to_the_template_maps_exactly_in_its_own_order(level):
     assert out.shape == (3, level.n_vertices, 3)
     assert np.abs(out - deviations[:, order]).max() <= 1e-9 * np.abs(deviations).max()
     assert (mapping.falloff == 1).all()
+    single = mapping.apply(deviations[1].astype(np.float32), dtype=np.float32)     # what a big target gets
+    assert single.dtype == np.float32 and single.shape == (level.n_vertices, 3)
+    np.testing.assert_allclose(single, out[1], atol=1e-6 * np.abs(deviations).max())
     inner = np.setdiff1d(np.arange(level.n_vertices), level.boundary_vertices)
     assert mapping.on_face[inverse[inner]].mean() >= 0.999   # a crease vertex may disagree with every triangle
 

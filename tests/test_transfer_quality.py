@@ -37,6 +37,25 @@ def test_flipped_triangles_counts_folds_not_motion():
         np.testing.assert_array_equal(among, expected)
 
 
+def test_checks_of_a_big_target_work_in_bounded_chunks_with_the_same_answers(monkeypatch):
+    """A 3M-vertex scan with 120 shapes: the checks take float32 deviations as they are, skip what
+    does not move and work a few shapes at a time (they had needed 24 GB and were killed)."""
+    vertices, triangles = _grid(12)
+    rng = np.random.default_rng(3)
+    d = np.zeros((7, len(vertices), 3), np.float32)
+    moving = vertices[:, 0] < 5                             # the "face": one side of the grid moves
+    d[:, moving] = rng.normal(scale=0.6, size=(7, int(moving.sum()), 3))
+    on_face = vertices[:, 0] < 3
+    whole = quality.flipped_triangles(vertices, d.astype(np.float64), triangles)
+    outside = quality.largest_displacement_outside(d.astype(np.float64), on_face, 2.0)
+    assert whole.sum() > 0 and outside.max() > 0
+    monkeypatch.setattr(quality, "CHUNK_ROWS", 10)         # one shape at a time
+    np.testing.assert_array_equal(quality.flipped_triangles(vertices, d, triangles), whole)
+    np.testing.assert_array_equal(quality.flipped_triangles(vertices, d, triangles, moving=moving), whole)
+    np.testing.assert_allclose(quality.largest_displacement_outside(d, on_face, 2.0), outside, rtol=1e-6)
+    np.testing.assert_array_equal(quality.moving_vertices(d, len(vertices)), moving)
+
+
 def test_flipped_triangles_ignores_slivers():
     vertices, triangles = _grid()
     vertices = np.vstack([vertices, [[2.5, 2.5, 0.0], [2.5000001, 2.5, 0.0], [2.5, 2.5000001, 0.0]]])

@@ -117,11 +117,13 @@ class MovementMap:
     def n_target(self) -> int:
         return int(self.weights.shape[0])
 
-    def apply(self, deviations) -> FloatArray:
+    def apply(self, deviations, dtype=np.float64) -> FloatArray:
         """Target deviations of template deviations.
 
         deviations : (s, n, 3) or (n, 3) float on the template
-        returns    : (s, N, 3) or (N, 3) float on the target, in its vertex order
+        dtype      : of the result (float32 halves a big target's memory; each shape's product
+                     runs in float64, so no (s, N, 3) float64 copy is ever made)
+        returns    : (s, N, 3) or (N, 3) on the target, in its vertex order
         """
         d = np.asarray(deviations)
         single = d.ndim == 2
@@ -129,9 +131,9 @@ class MovementMap:
             d = d[None]
         if d.ndim != 3 or d.shape[1:] != (self.n_template, 3):
             raise ValueError(f"deviations must have shape (s, {self.n_template}, 3), got {np.shape(deviations)}")
-        s = len(d)
-        flat = np.ascontiguousarray(d.transpose(1, 0, 2).reshape(self.n_template, 3 * s), dtype=np.float64)
-        out = (self.weights @ flat).reshape(self.n_target, s, 3).transpose(1, 0, 2)
+        out = np.empty((len(d), self.n_target, 3), dtype=dtype)
+        for shape, deviation in enumerate(d):           # one (N, 3) product each: no transposed copies
+            out[shape] = self.weights @ np.asarray(deviation, dtype=np.float64)
         return out[0] if single else out
 
     def carry(self, attributes, fill=np.nan) -> FloatArray:

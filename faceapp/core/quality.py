@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
+from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points, as_triangles
 
 
 def _batch(deviations, n: int) -> FloatArray:
-    d = np.asarray(deviations, dtype=np.float64)
+    """(s, n, 3) view of one or a batch of deviations, float32 or float64 as given (no copy)."""
+    d = np.asarray(deviations)
+    if not np.issubdtype(d.dtype, np.floating):
+        d = d.astype(np.float64)
     if d.ndim == 2:
         d = d[None]
     if d.ndim != 3 or d.shape[1:] != (n, 3):
@@ -29,9 +32,27 @@ def _batch(deviations, n: int) -> FloatArray:
 
 #: triangles smaller than this fraction of the median neutral triangle are slivers, not counted
 SLIVER_AREA = 0.01
+#: the checks below work through the shapes in chunks of about this many (triangle or vertex)
+#: rows, so that a 3M-vertex scan with 120 shapes needs a few hundred MB, not tens of GB
+CHUNK_ROWS = 2_000_000
 
 
-def flipped_triangles(neutral, deviations, triangles, chunk: int = 8, within=None):
+def _chunk(rows: int) -> int:
+    """Shapes per chunk when each shape has ``rows`` rows."""
+    return max(1, CHUNK_ROWS // max(int(rows), 1))
+
+
+def moving_vertices(deviations, n: int) -> BoolArray:
+    """(n,) bool: vertices that any of the deviations (s, n, 3) moves at all."""
+    d = _batch(deviations, n)
+    moving = np.zeros(n, bool)
+    step = _chunk(n)
+    for start in range(0, len(d), step):
+        moving |= (d[start:start + step] != 0).any(axis=(0, 2))
+    return moving
+
+
+def flipped_triangles(neutral, deviations, triangles, within=None, moving=None):
     """(s,) int: per shape, triangles whose normal turns by more than 90 degrees.
 
     Slivers (neutral area below :data:`SLIVER_AREA` of the median, as decimated scans have by
@@ -39,9 +60,11 @@ def flipped_triangles(neutral, deviations, triangles, chunk: int = 8, within=Non
     registration's own measure (:func:`faceapp.core.metrics.flipped_triangle_mask`) also removes
     a global rotation per pose, which a deviation from the neutral does not have.
     neutral    : (n, 3) float
-    deviations : (s, n, 3) or (n, 3) float
+    deviations : (s, n, 3) or (n, 3) float (float32 is not copied to float64 as a whole)
     triangles  : (t, 3) int
     within     : (t,) bool, optional: then returns ((s,) all, (s,) among these triangles), one pass
+    moving     : (n,) bool, optional: the vertices any deviation moves (computed when None); a
+                 triangle with no moving corner cannot turn and is not looked at
     """
     v = as_finite_points(neutral, "neutral")
     f = as_triangles(triangles, len(v), "triangles")
@@ -51,27 +74,35 @@ def flipped_triangles(neutral, deviations, triangles, chunk: int = 8, within=Non
     if len(f):
         before = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
         area = np.linalg.norm(before, axis=1)
-        keep = area >= SLIVER_AREA * np.median(area)
+        moves = moving_vertices(d, len(v)) if moving is None else np.asarray(moving, dtype=bool).reshape(len(v))
+        keep = (area >= SLIVER_AREA * np.median(area)) & moves[f].any(axis=1)
         f, before, subset = f[keep], before[keep], subset[keep]
-        for start in range(0, len(d), chunk):
-            p = v[None] + d[start:start + chunk]
-            after = np.cross(p[:, f[:, 1]] - p[:, f[:, 0]], p[:, f[:, 2]] - p[:, f[:, 0]])
+        used, corner = np.unique(f, return_inverse=True)          # only the kept triangles' corners
+        corner = corner.reshape(f.shape)
+        step = _chunk(max(len(f), len(used)))
+        for start in range(0, len(d), step):
+            p = v[used][None] + d[start:start + step][:, used]
+            after = np.cross(p[:, corner[:, 1]] - p[:, corner[:, 0]], p[:, corner[:, 2]] - p[:, corner[:, 0]])
             turned = np.einsum("td,std->st", before, after) < 0
-            counts[start:start + chunk] = turned.sum(axis=1)
-            counts_within[start:start + chunk] = turned[:, subset].sum(axis=1)
+            counts[start:start + step] = turned.sum(axis=1)
+            counts_within[start:start + step] = turned[:, subset].sum(axis=1)
     return counts if within is None else (counts, counts_within)
 
 
 def largest_displacement_outside(deviations, on_face, face_size: float) -> FloatArray:
     """(s,) float: per shape, the largest displacement of a vertex off the face, / face size.
 
-    on_face : (n,) bool the vertices of the face region
+    deviations : (s, n, 3) or (n, 3) float
+    on_face    : (n,) bool the vertices of the face region
     """
     mask = np.asarray(on_face, dtype=bool)
     d = _batch(deviations, len(mask))
-    if mask.all():
-        return np.zeros(len(d))
-    return np.linalg.norm(d[:, ~mask], axis=2).max(axis=1) / float(face_size)
+    out = np.zeros(len(d))
+    off = np.flatnonzero(~mask & moving_vertices(d, len(mask)))    # still vertices add nothing
+    step = _chunk(len(off))
+    for start in range(0, len(d) if len(off) else 0, step):
+        out[start:start + step] = np.linalg.norm(d[start:start + step][:, off], axis=2).max(axis=1)
+    return out / float(face_size)
 
 
 def mirror_pairs(symmetric_neutral, axis: int = 0, tolerance: float = 0.02) -> IntArray:

@@ -212,7 +212,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
                                  template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
                                  target_sides=target_sides,
                                  opening_motion=opening_motion(template) if target_sides else None)
-    target_deltas = movement.apply(template_deltas).astype(np.float32)
+    target_deltas = movement.apply(template_deltas, dtype=np.float32)
     t2 = time.perf_counter()
     expression = {"scale": expression_scale, "units": None if units is None else units,
                   "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
@@ -346,7 +346,7 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
     else:
         on_face_triangle = result.movement.on_face[target.triangles].all(axis=1)
         flipped, on_face = quality.flipped_triangles(target.vertices, deltas, target.triangles,
-                                                     within=on_face_triangle)
+                                                     within=on_face_triangle, moving=result.movement.falloff > 0)
         report["flipped_triangles_on"] = "target"
     report["flipped_triangles"] = {
         "total": int(flipped.sum()), "shapes_with_flips": int((flipped > 0).sum()),
