@@ -53,6 +53,7 @@ def test_checks_of_a_big_target_work_in_bounded_chunks_with_the_same_answers(mon
     np.testing.assert_array_equal(quality.flipped_triangles(vertices, d, triangles), whole)
     np.testing.assert_array_equal(quality.flipped_triangles(vertices, d, triangles, moving=moving), whole)
     np.testing.assert_allclose(quality.largest_displacement_outside(d, on_face, 2.0), outside, rtol=1e-6)
+    np.testing.assert_allclose(quality.largest_displacement_outside(d, on_face, 2.0, moving), outside, rtol=1e-6)
     np.testing.assert_array_equal(quality.moving_vertices(d, len(vertices)), moving)
 
 

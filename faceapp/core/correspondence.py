@@ -197,8 +197,9 @@ class SurfaceIndex:
             from faceapp.core.geometry import triangle_normals, vertex_normals
 
             self.normals_estimated = False
-            self.face_normals = triangle_normals(self.vertices, f)
-            self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f)
+            weighted = triangle_normals(self.vertices, f, unit=False)
+            self.face_normals = _unit(weighted)
+            self.vertex_normals = normals if normals is not None else vertex_normals(self.vertices, f, weighted)
             self._mark_boundary()
             points, self._sample_triangle = surface_samples(self.vertices, f, samples)
             self._tree = kd_tree(points)

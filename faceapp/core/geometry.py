@@ -28,14 +28,16 @@ def triangle_areas(vertices, triangles) -> FloatArray:
     return 0.5 * np.linalg.norm(triangle_normals(vertices, triangles, unit=False), axis=1)
 
 
-def vertex_normals(vertices, triangles) -> FloatArray:
+def vertex_normals(vertices, triangles, weighted_normals=None) -> FloatArray:
     """(n, 3) float: unit area-weighted vertex normals (zero rows for unused vertices).
 
     vertices  : (n, 3) float
     triangles : (t, 3) int
+    weighted_normals : (t, 3) float, the triangles' ``triangle_normals(unit=False)`` when the
+                caller has them (a 3M-vertex scan's cross products take a second)
     """
     v = as_points(vertices, "vertices")
-    weighted = triangle_normals(v, triangles, unit=False)
+    weighted = triangle_normals(v, triangles, unit=False) if weighted_normals is None else weighted_normals
     corners = np.asarray(triangles, dtype=np.int64).reshape(-1)
     per_corner = np.repeat(weighted, 3, axis=0)
     normals = np.stack([np.bincount(corners, weights=per_corner[:, axis], minlength=len(v))

@@ -67,12 +67,16 @@ def target_to_template_errors(target_points, vertices, triangles,
     target_points : (m, 3) float
     vertices      : (n, 3) float conformed template; triangles (t, 3) int
     reach         : longest distance (target units) at which a target point counts as covered
-    returns       : ((m,) float distances, (m,) bool covered)
+    returns       : ((m,) float distances (inf for points more than twice ``reach`` away), (m,)
+                    bool covered)
     """
     from faceapp.core.correspondence import SurfaceIndex
 
     index = SurfaceIndex(vertices, triangles)
-    matches = index.closest(as_finite_points(target_points, "target points"))
+    # the points beyond reach are not covered whatever their distance: not searched for (a 3M-vertex
+    # bust is mostly beyond it), their distance is inf
+    matches = index.closest(as_finite_points(target_points, "target points"),
+                            search_radius=2.0 * reach if np.isfinite(reach) else None)
     return matches.distances, ~matches.on_boundary & (matches.distances <= reach)
 
 

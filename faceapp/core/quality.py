@@ -79,26 +79,34 @@ def flipped_triangles(neutral, deviations, triangles, within=None, moving=None):
         f, before, subset = f[keep], before[keep], subset[keep]
         used, corner = np.unique(f, return_inverse=True)          # only the kept triangles' corners
         corner = corner.reshape(f.shape)
+        # the deformed edges are the neutral ones plus the deviations' differences, in the
+        # deviations' own precision (edges, not positions: float32 loses nothing of a small edge)
+        edge_1 = (v[f[:, 1]] - v[f[:, 0]]).astype(d.dtype)
+        edge_2 = (v[f[:, 2]] - v[f[:, 0]]).astype(d.dtype)
+        before = before.astype(d.dtype)
         step = _chunk(max(len(f), len(used)))
         for start in range(0, len(d), step):
-            p = v[used][None] + d[start:start + step][:, used]
-            after = np.cross(p[:, corner[:, 1]] - p[:, corner[:, 0]], p[:, corner[:, 2]] - p[:, corner[:, 0]])
+            moved = d[start:start + step][:, used]
+            first = moved[:, corner[:, 0]]
+            after = np.cross(edge_1 + (moved[:, corner[:, 1]] - first), edge_2 + (moved[:, corner[:, 2]] - first))
             turned = np.einsum("td,std->st", before, after) < 0
             counts[start:start + step] = turned.sum(axis=1)
             counts_within[start:start + step] = turned[:, subset].sum(axis=1)
     return counts if within is None else (counts, counts_within)
 
 
-def largest_displacement_outside(deviations, on_face, face_size: float) -> FloatArray:
+def largest_displacement_outside(deviations, on_face, face_size: float, moving=None) -> FloatArray:
     """(s,) float: per shape, the largest displacement of a vertex off the face, / face size.
 
     deviations : (s, n, 3) or (n, 3) float
     on_face    : (n,) bool the vertices of the face region
+    moving     : (n,) bool, optional: the vertices any deviation moves (computed when None)
     """
     mask = np.asarray(on_face, dtype=bool)
     d = _batch(deviations, len(mask))
     out = np.zeros(len(d))
-    off = np.flatnonzero(~mask & moving_vertices(d, len(mask)))    # still vertices add nothing
+    moves = moving_vertices(d, len(mask)) if moving is None else np.asarray(moving, dtype=bool).reshape(len(mask))
+    off = np.flatnonzero(~mask & moves)                             # still vertices add nothing
     step = _chunk(len(off))
     for start in range(0, len(d) if len(off) else 0, step):
         out[start:start + step] = np.linalg.norm(d[start:start + step][:, off], axis=2).max(axis=1)

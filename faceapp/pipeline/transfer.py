@@ -338,6 +338,7 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
     names = result.names
     deltas = result.target_deltas
     report: dict = {}
+    moving = result.movement.falloff > 0                  # every other target vertex stays still
     # flipped triangles on the target's own triangulation (the conformed template for a cloud)
     if target.is_points:
         flipped = quality.flipped_triangles(conformed, result.template_deltas, lvl.triangles)
@@ -346,7 +347,7 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
     else:
         on_face_triangle = result.movement.on_face[target.triangles].all(axis=1)
         flipped, on_face = quality.flipped_triangles(target.vertices, deltas, target.triangles,
-                                                     within=on_face_triangle, moving=result.movement.falloff > 0)
+                                                     within=on_face_triangle, moving=moving)
         report["flipped_triangles_on"] = "target"
     report["flipped_triangles"] = {
         "total": int(flipped.sum()), "shapes_with_flips": int((flipped > 0).sum()),
@@ -354,7 +355,7 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
         "per_shape": {n: int(c) for n, c in zip(names, flipped) if c},
         "on_face_per_shape": {n: int(c) for n, c in zip(names, on_face) if c},
         "about": "triangles a shape turns over (slivers not counted); on_face: all corners on the face region"}
-    outside = quality.largest_displacement_outside(deltas, result.movement.on_face, face_size)
+    outside = quality.largest_displacement_outside(deltas, result.movement.on_face, face_size, moving)
     worst = int(np.argmax(outside))
     report["displacement_outside_face"] = {"max": float(outside[worst]), "shape": names[worst],
                                            "units": "fraction of face size"}
