@@ -31,6 +31,7 @@ mostly off the face (eyeballs, teeth, a tongue, inner mouth shells) stay still.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -131,10 +132,18 @@ class MovementMap:
             d = d[None]
         if d.ndim != 3 or d.shape[1:] != (self.n_template, 3):
             raise ValueError(f"deviations must have shape (s, {self.n_template}, 3), got {np.shape(deviations)}")
-        out = np.empty((len(d), self.n_target, 3), dtype=dtype)
-        for shape, deviation in enumerate(d):           # one (N, 3) product each: no transposed copies
-            out[shape] = self.weights @ np.asarray(deviation, dtype=np.float64)
+        rows, weights = self._moving_rows
+        out = np.zeros((len(d), self.n_target, 3), dtype=dtype)
+        for shape, deviation in enumerate(d):           # one product each: no transposed copies
+            out[shape, rows] = weights @ np.asarray(deviation, dtype=np.float64)
         return out[0] if single else out
+
+    @cached_property
+    def _moving_rows(self) -> tuple[IntArray, sp.csr_matrix]:
+        """The target vertices with any weight, and their rows of ``weights`` (the others stay
+        still: on a 3M-vertex bust most of them; their zeros are never written)."""
+        rows = np.flatnonzero(np.diff(self.weights.indptr) > 0)
+        return rows, self.weights[rows]
 
     def carry(self, attributes, fill=np.nan) -> FloatArray:
         """Per-vertex template attributes (colours, UVs) interpolated at every target vertex.
