@@ -64,6 +64,10 @@ class RegistrationError(FaceappError):
     """The template cannot be fitted to the target with the given input."""
 
 
+class OutOfMemoryError(FaceappError):
+    """A stage would need more memory than this machine has (checked before allocating)."""
+
+
 class TemplateError(FaceappError):
     """The shipped template resources are missing or inconsistent."""
 

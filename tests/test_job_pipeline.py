@@ -140,6 +140,26 @@ def test_cancel_leaves_the_out_folder_untouched(canonical, template, fitted, tmp
     assert not fresh.exists()
 
 
+def test_a_target_too_big_for_this_machine_is_refused_before_mapping(canonical, template, fitted, tmp_path,
+                                                                     monkeypatch):
+    """Every shape on every vertex of a multi-million-vertex scan can exceed the machine's memory:
+    the job says so before allocating (it was killed by the system), and the out folder is untouched."""
+    import faceapp.pipeline.transfer as transfer_stage
+    from faceapp.errors import OutOfMemoryError
+
+    target, landmarks = canonical
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("an earlier result")
+    before = snapshot(out)
+    monkeypatch.setattr(transfer_stage, "JOB_BYTES_PER_VERTEX_SHAPE", 10 ** 12)   # as if 468 vertices were 40 billion
+    settings = JobSettings(target=target, landmarks=landmarks, out_dir=out, exports=("shapes",))
+    with pytest.raises(OutOfMemoryError, match=r"shapes and AUs on 468 target vertices would need about .* of "
+                                               r"memory, only .* is available; decimate the target"):
+        run_job(settings, template=template, registration=fitted.registration)
+    assert snapshot(out) == before
+
+
 def test_bad_target_or_landmark_file_exits_1_with_one_line(canonical, tmp_path):
     target, landmarks = canonical
     bad_mesh = tmp_path / "bad.obj"

@@ -2,6 +2,8 @@
 
 Readers estimate the bytes a file will need from its header or size and call
 :func:`check_memory` before allocating; it raises :class:`~faceapp.errors.MeshTooLargeError`.
+Later stages that allocate in proportion to the target (every shape on every target vertex)
+ask :func:`memory_shortfall` and raise their own error.
 """
 
 from __future__ import annotations
@@ -65,10 +67,17 @@ def format_bytes(n: float) -> str:
     return f"{n:.1f} PB"
 
 
-def check_memory(path, needed: float, what: str) -> None:
-    """Raise MeshTooLargeError when ``needed`` bytes (for ``what``) exceed the usable memory."""
+def memory_shortfall(needed: float, what: str) -> str | None:
+    """The reason ``needed`` bytes (for ``what``) exceed the usable memory, or None when they fit."""
     available = available_memory()
     if needed > USABLE_FRACTION * available:
-        raise MeshTooLargeError(
-            path, f"{what} would need about {format_bytes(needed)} of memory, "
-                  f"only {format_bytes(available)} is available")
+        return (f"{what} would need about {format_bytes(needed)} of memory, "
+                f"only {format_bytes(available)} is available")
+    return None
+
+
+def check_memory(path, needed: float, what: str) -> None:
+    """Raise MeshTooLargeError when ``needed`` bytes (for ``what``) exceed the usable memory."""
+    reason = memory_shortfall(needed, what)
+    if reason:
+        raise MeshTooLargeError(path, reason)

@@ -208,6 +208,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     closure = lid_closure(template_deltas, names, conformed, template, face_size) if close_lids else {}
     t1 = time.perf_counter()
     _check_cancelled(cancel)
+    check_transfer_memory(len(names), target.n_vertices)
     movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
                                  target_sides=target_sides,
@@ -227,6 +228,23 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     if closure:
         result.quality["lid_closure"] = closure
     return result
+
+
+#: bytes per target vertex and shape of the whole job after registration: the float32 deviations
+#: (12) and as much again for the quality checks and exports (measured: a 3.2M-vertex scan with
+#: 123 shapes and AUs peaks at 9.6 GB, ``benchmarks/large_target.py``)
+JOB_BYTES_PER_VERTEX_SHAPE = 24
+
+
+def check_transfer_memory(n_shapes: int, n_vertices: int) -> None:
+    """Raise OutOfMemoryError before mapping ``n_shapes`` onto a target this machine cannot hold."""
+    from faceapp.errors import OutOfMemoryError
+    from faceapp.io.memory import memory_shortfall
+
+    reason = memory_shortfall(JOB_BYTES_PER_VERTEX_SHAPE * n_shapes * n_vertices,
+                              f"{n_shapes} shapes and AUs on {n_vertices} target vertices")
+    if reason:
+        raise OutOfMemoryError(f"{reason}; decimate the target (or use fewer shapes) and run again")
 
 
 def _check_cancelled(cancel) -> None:
