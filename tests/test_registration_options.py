@@ -101,6 +101,27 @@ def test_new_options_are_validated():
         RegistrationOptions(landmark_release=2.0)
     with pytest.raises(ValueError, match="stretched_affine_regularization"):
         RegistrationOptions(stretched_affine_regularization=-0.1)
+    with pytest.raises(ValueError, match="proposed_landmark_weight"):
+        RegistrationOptions(proposed_landmark_weight=0.0)
+
+
+def test_proposed_landmarks_weigh_less_than_placed_ones(case, template):
+    """A proposal's landmarks (with a confidence) pull ``proposed_landmark_weight`` times their
+    confidence squared, at least the floor; a file without confidences (placed) pulls fully."""
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.core.nonrigid import landmark_confidence_weights
+    from faceapp.pipeline.register import run_registration
+
+    np.testing.assert_allclose(landmark_confidence_weights([1.0, 0.8, 0.2, np.nan], 0.1, 0.25),
+                               [0.25, 0.16, 0.1, 0.25])
+    names = tuple(template.landmark_names)
+    options = RegistrationOptions(dense=False)
+    placed = run_registration(case.mesh, LandmarkSet(names, case.landmarks), options, template)
+    proposed = run_registration(case.mesh, LandmarkSet(names, case.landmarks, confidence=np.ones(len(names))),
+                                options, template)
+    assert placed.report["landmarks"]["weights"] is None
+    assert proposed.report["landmarks"]["weights"]["mean"] == pytest.approx(0.25)
+    assert not np.allclose(placed.result.coarse, proposed.result.coarse)
 
 
 

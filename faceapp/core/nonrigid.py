@@ -218,6 +218,16 @@ class RegistrationOptions:
     landmark_release   : on the dense level from its second step, landmarks whose triangle is
                          matched at all three corners weigh this much (1: unchanged). 0.2-0.5
                          measured no change (the dense schedule's data dominates there)
+    proposed_landmark_weight : landmarks given with a confidence (proposed, not placed or
+                         confirmed) weigh this times their confidence squared: even a sure detector
+                         landmark is 0.5-2% of face size off, where a placed one is exact. Measured
+                         with the proposals of benchmarks/landmarks.py (fit error with the proposal
+                         / with the true or hand-placed landmarks): ground truth (14 cases) median
+                         1.09 / 1.08 / 1.07 / 1.05 at 1 / 0.5 / 0.25 / 0.1, within 10% 8 / 9 / 10
+                         / 10 cases, correspondence 1.56 / 1.53 / 1.51 / 1.50 x the true
+                         landmarks'; six shared scans median 0.99 / 1.02 / 0.98 / 0.98 (walt-head
+                         1.32 / 1.21 / 1.35 / 1.22, no trend: the rest within +-0.1). At 0.1 the
+                         floor holds every landmark (confidence no longer counts), so 0.25
     confidence_floor   : :func:`landmark_confidence_weights`' floor, for landmarks given with a
                          confidence (proposed ones; placed ones weigh 1); not measured here (the
                          ground-truth landmarks carry no confidence)
@@ -253,6 +263,7 @@ class RegistrationOptions:
     rest_placement: str = "affine"
     boundary_rows: str = "one_sided"
     landmark_release: float = 1.0
+    proposed_landmark_weight: float = 0.25
     confidence_floor: float = 0.1
     boundary_rows_openings: bool = False
     landmark_warp: float = 20.0
@@ -287,6 +298,8 @@ class RegistrationOptions:
             raise ValueError("max_distance, rigid_max_distance and convergence must be positive")
         if not 0 <= self.confidence_floor <= 1:
             raise ValueError("confidence_floor must be in [0, 1]")
+        if not (np.isfinite(self.proposed_landmark_weight) and self.proposed_landmark_weight > 0):
+            raise ValueError("proposed_landmark_weight must be positive")
         if self.landmark_warp < 0:
             raise ValueError("landmark_warp must be non-negative")
         if self.rest_affine_fraction is not None and not 0 <= self.rest_affine_fraction <= 1:
@@ -377,19 +390,21 @@ class RegistrationResult:
     head_choice: dict | None = None
 
 
-def landmark_confidence_weights(confidence, floor: float = 0.1) -> FloatArray:
+def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1.0) -> FloatArray:
     """(k,) float: the weight of each landmark's term given its confidence (k,) in [0, 1].
 
-    ``weight = clip(confidence, 0, 1) ** 2``, at least ``floor``: a landmark proposed with
-    confidence 0.5 pulls a quarter as hard as a sure one, and none is ignored entirely (a
+    ``weight = scale * clip(confidence, 0, 1) ** 2``, at least ``floor``: a landmark proposed
+    with confidence 0.5 pulls a quarter as hard as a sure one, and none is ignored entirely (a
     registration needs all 44 to orient the template). NaN confidences count as 1 (unknown: as a
-    placed landmark).
+    placed landmark). ``scale`` is :attr:`RegistrationOptions.proposed_landmark_weight`.
     """
     c = np.asarray(confidence, dtype=np.float64).reshape(-1)
     if not 0 <= floor <= 1:
         raise ValueError(f"floor must be in [0, 1], got {floor}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be positive, got {scale}")
     c = np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), 1.0)
-    return np.maximum(c * c, floor)
+    return np.maximum(scale * c * c, floor)
 
 
 # ---------------------------------------------------------------------- operators

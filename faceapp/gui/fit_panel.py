@@ -45,6 +45,7 @@ NUMBER_FIELDS = (
     ("rigid_iterations", "Rigid iterations", 0, 100, 1, 0, "scaled-ICP rounds on the surface"),
     ("affine_iterations", "Affine iterations", 0, 100, 1, 0, "global affine rounds (0 skips the affine stage)"),
     ("affine_regularization", "Affine regularisation", 0.0, 10.0, 0.05, 3, "pull of the affine fit toward the similarity"),
+    ("proposed_landmark_weight", "Proposed landmark wt", 0.01, 10.0, 0.05, 2, "proposed (not placed or confirmed) landmarks weigh this times their confidence squared"),
 )
 
 

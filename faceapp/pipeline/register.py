@@ -189,8 +189,9 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     options   : faceapp.core.nonrigid.RegistrationOptions (defaults if None)
     template  : faceapp.io.template.Template (default: load_template())
     use_confidence : when ``landmarks.confidence`` is set, weight each landmark's term by it
-                (:func:`faceapp.core.nonrigid.landmark_confidence_weights`: confidence squared, at
-                least ``options.confidence_floor``), so uncertain proposed landmarks pull less
+                (:func:`faceapp.core.nonrigid.landmark_confidence_weights`: confidence squared times
+                ``options.proposed_landmark_weight``, at least ``options.confidence_floor``), so
+                proposed landmarks pull less than placed ones, and uncertain ones least
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
@@ -218,7 +219,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     weights = None
     if use_confidence and landmarks.confidence is not None:
         lookup = dict(zip(landmarks.names, landmarks.confidence))
-        weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor)
+        weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor,
+                                              options.proposed_landmark_weight)
     result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
 
     t0 = time.perf_counter()
