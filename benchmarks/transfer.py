@@ -198,7 +198,7 @@ def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) 
     source = np.asarray(level.deviations, dtype=np.float64)
     print(f"{case_name}: {mesh.n_vertices} target vertices, {len(source)} shapes; best of {repeats}")
     print(f"{'method':14s} {'transfer s':>10s} {'mapping s':>10s} {'total s':>8s} {'cpu s':>7s} {'map s/Mv':>9s}")
-    for label in methods:
+    for label in (m for m in methods if m != ORACLE):                       # the oracle is no method to time
         method, options = METHOD_VARIANTS[label]
         best = None
         for _ in range(repeats):
@@ -207,7 +207,7 @@ def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) 
             w1 = time.perf_counter()
             movement = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
                                          template_neutral=level.neutral, face_size=case.face_size)
-            movement.apply(deltas)
+            movement.apply(deltas, dtype=np.float32)                          # as the pipeline does
             w2, c2 = time.perf_counter(), time.process_time()
             run = (w1 - w0, w2 - w1, w2 - w0, c2 - c0)
             best = run if best is None or run[2] < best[2] else best
