@@ -81,6 +81,8 @@ def test_rotated_scaled_identity_gives_the_same_landmarks(new_identity, template
     # measured: median 0.5%, max 2.2% of the face size
     assert np.median(errors) < 0.015
     assert errors.max() < 0.06
+    nose = template.landmark_names.index("nose_tip")           # moved onto the nose's most protruding part
+    assert proposal.sources[nose] == "geometry" and errors[nose] < 0.01
 
 
 def test_landmarks_lie_on_the_surface(new_identity):
@@ -130,7 +132,8 @@ def test_cli_writes_a_valid_landmark_file(tmp_path, target_file, template):
     assert main(["landmarks", str(target_file("walt-head")), "--out", str(out)]) == 0
     landmarks = read_landmarks(out, known_names=template.landmark_names)
     assert landmarks.names == tuple(template.landmark_names)
-    assert set(landmarks.sources) <= {"detector+fit", "fit"} and "detector+fit" in landmarks.sources
+    assert set(landmarks.sources) <= {"detector+fit", "fit", "geometry"} and "detector+fit" in landmarks.sources
+    assert landmarks.sources[template.landmark_names.index("nose_tip")] == "geometry"
     assert landmarks.confidence is not None and np.all((landmarks.confidence >= 0) & (landmarks.confidence <= 1))
     document = json.loads(out.read_text())
     assert document["proposal"]["method"] == "mediapipe-face-mesh-views+template-fit"

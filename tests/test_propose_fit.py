@@ -148,6 +148,39 @@ def test_fit_check_corrects_a_displaced_detector_landmark(target_file, template,
     assert np.median(combined) > 0.7
 
 
+@pytest.mark.parametrize("name", ["walt-head", "ict-identity"])
+def test_a_nose_tip_proposed_up_the_bridge_moves_to_the_nose_s_most_protruding_part(name, identity, target_file,
+                                                                                     template, repo_root):
+    """The detector (on renderings of stylised noses) and the fit put walt-head's nose tip 4.4% of
+    the face size up the bridge; the geometry of the nose puts it back (also on a new ICT face in
+    mm, Z up and turned, whose true nose tip is the template's own landmark, proposed 2% off)."""
+    from faceapp.core.landmark_fit import nose_tip_on_geometry
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+
+    if name == "ict-identity":
+        mesh, truth = identity
+        off, allowed = 0.02, 0.006
+    else:
+        mesh = load_mesh(target_file(name)).mesh
+        truth = read_landmarks(repo_root / "tests" / "data" / "landmarks" / f"{name}.json").as_array(
+            template.landmark_names)
+        off, allowed = 0.044, 0.025   # measured 2.1% (1.3% from the hand-placed tip itself: that is the
+        #                               most protruding point, the template's landmark lies off its own)
+    nose = template.landmark_names.index("nose_tip")
+    size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
+    up = truth[template.landmark_names.index("nose_bridge_top")] - truth[nose]
+    proposed = truth.copy()
+    proposed[nose] = truth[nose] + off * size * up / np.linalg.norm(up)
+    tip = nose_tip_on_geometry(mesh.vertices, proposed, template.dense.landmark_positions(),
+                               template.dense.neutral, nose)
+    assert np.linalg.norm(tip - truth[nose]) / size < allowed
+    far = proposed.copy()
+    far[nose] = truth[nose] + 10 * size * up / np.linalg.norm(up)   # no target point near: no move
+    assert nose_tip_on_geometry(mesh.vertices, far, template.dense.landmark_positions(),
+                                template.dense.neutral, nose) is None
+
+
 def test_combined_confidence_follows_agreement():
     from faceapp.core.landmark_fit import LandmarkFit, combine_landmarks
     from faceapp.core.rigid import Similarity
@@ -266,7 +299,8 @@ def test_cli_register_auto_reports_the_path_of_every_landmark(tmp_path, target_f
     assert section["path"] == "auto"
     assert section["method"] == "mediapipe-face-mesh-views+template-fit"
     assert set(section["sources"]) == set(template.landmark_names)
-    assert set(section["sources"].values()) <= {"detector+fit", "fit"}
+    assert set(section["sources"].values()) <= {"detector+fit", "fit", "geometry"}
+    assert section["sources"]["nose_tip"] == "geometry"
     assert sum(section["source_counts"].values()) == 44
     assert section["flagged"] == [n for n, c in section["confidence"].items() if c < 0.5]
     assert report["registration"]["status"] == "ok"

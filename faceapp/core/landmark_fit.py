@@ -80,9 +80,24 @@ RESIDUAL_SCALE = 0.01
 #: template vertices within this fraction of the face size of a landmark make its neighbourhood
 NEIGHBOURHOOD = 0.06
 
+#: the nose tip is moved to the most protruding part of the nose: the target points within
+#: NOSE_TIP_RADIUS (fraction of the face size) of the proposed tip, the mean of those within
+#: NOSE_TIP_BAND of the highest along the face's forward direction, plus the template's own
+#: offset of its nose-tip landmark from that point (0.56% of its face size). Measured on the
+#: proposals of benchmarks/landmarks.py (nose-tip error, % of face size, median): 14 ground-truth
+#: cases 0.72 -> 0.40, six shared scans 2.5 -> 1.3 (walt-head 4.4 -> 1.7, brucewick 4.1 -> 2.9,
+#: demosthenes 1.9 -> 0.9; nefertiti 0.4 -> 0.8 and the rotated cloud 0.9 -> 1.3 worse). Band
+#: 0.002 / 0.01: 0.55 / 0.58 on the ground truth; radius 0.08, or searching again around the
+#: new point until it stays: walt-head 1.3, but the sheared, stretched cloud 2.2 -> 3.6
+NOSE_TIP_RADIUS = 0.05
+NOSE_TIP_BAND = 0.005
+#: the template's forward direction (ICT: +Z forward, +Y up)
+TEMPLATE_FORWARD = np.array([0.0, 0.0, 1.0])
+
 SOURCE_DETECTOR = "detector"
 SOURCE_FIT = "fit"
 SOURCE_BOTH = "detector+fit"
+SOURCE_GEOMETRY = "geometry"
 
 
 @dataclass(frozen=True, eq=False)
@@ -324,6 +339,45 @@ def geometric_landmark_fit(index, vertices, triangles, template, orientation=Non
 
 
 # ---------------------------------------------------------------------------- combining
+def most_protruding(points, centre, forward, radius: float, band: float) -> FloatArray | None:
+    """(3,) float: the mean of the ``points`` (m, 3) within ``radius`` of ``centre`` (3,) that lie
+    within ``band`` of the highest of them along the unit ``forward`` (3,); None when none is near."""
+    p = as_finite_points(points, "points")
+    near = p[np.linalg.norm(p - centre, axis=1) <= radius]
+    if len(near) == 0:
+        return None
+    height = near @ forward
+    return near[height >= height.max() - band].mean(axis=0)
+
+
+def nose_tip_on_geometry(points, positions, template_positions, template_vertices, nose: int) -> FloatArray | None:
+    """(3,) float: the proposed nose tip ``positions[nose]`` moved to the nose's most protruding
+    part (:data:`NOSE_TIP_RADIUS`, :data:`NOSE_TIP_BAND`), or None when no target point is near.
+
+    points             : (m, 3) float  the target's vertices (or cloud points)
+    positions          : (44, 3) float the proposed landmarks (their similarity to the template's
+                         gives the face's forward direction and scale)
+    template_positions : (44, 3) float the template's landmarks; template_vertices (n, 3) its neutral
+    The template's own nose-tip landmark lies a little off its most protruding point; that
+    offset, carried by the similarity, is added (the result may lie just off the surface).
+    """
+    from faceapp.core.rigid import similarity_from_points
+
+    tpl = as_finite_points(template_positions, "template landmarks")
+    tpl_size = float(np.linalg.norm(np.ptp(tpl, axis=0)))
+    tpl_tip = most_protruding(template_vertices, tpl[nose], TEMPLATE_FORWARD, NOSE_TIP_RADIUS * tpl_size,
+                              NOSE_TIP_BAND * tpl_size)
+    placed = as_finite_points(positions, "landmarks")
+    similarity = similarity_from_points(tpl, placed)
+    rotation = np.asarray(similarity.rotation)
+    size = float(np.linalg.norm(np.ptp(placed, axis=0)))
+    tip = most_protruding(points, placed[nose], rotation @ TEMPLATE_FORWARD, NOSE_TIP_RADIUS * size,
+                          NOSE_TIP_BAND * size)
+    if tip is None or tpl_tip is None:
+        return None
+    return tip + similarity.scale * (rotation @ (tpl[nose] - tpl_tip))
+
+
 def combine_landmarks(detected, detected_confidence, fit: LandmarkFit) -> tuple[FloatArray, FloatArray, tuple]:
     """Merge detector landmarks with the fit they pulled: (positions (44, 3), confidence (44,), sources).
 

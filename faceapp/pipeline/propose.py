@@ -13,6 +13,8 @@ GUI call. Three paths, each landmark saying in ``sources`` which one placed it:
    landmarks with weight ``confidence**2``; the landmarks are read off the fit and their
    confidence says how well detector and fit agree ("detector+fit" where the detector was
    confident, "fit" where the fit placed an unsure one) (:mod:`faceapp.core.landmark_fit`);
+   then the nose tip moves to the nose's most protruding part ("geometry": the detector, on
+   renderings of stylised noses, and the fit both place it a few % of the face size off);
 3. **geometric fallback**, when no view gives a confident face (stylised or non-human faces,
    partial point clouds) or the detector is switched off: the pose from the symmetry plane,
    nose and up, the size from the head's width, a landmark-free template fit ("fit").
@@ -37,6 +39,8 @@ from faceapp.core.landmark_fit import SOURCE_DETECTOR, SOURCE_FIT, LandmarkFit
 from faceapp.core.mesh import Mesh
 
 SOURCE_USER = "user"
+#: the landmark the proposal moves onto the geometry after the fit (the nose's most protruding part)
+NOSE_TIP = "nose_tip"
 CHECK_BELOW = 0.5
 DEFAULT_SIZE = 320
 SEARCH_SIZE = 224
@@ -62,7 +66,7 @@ class LandmarkProposal:
     names      : (44,) landmark names, in the template's order
     positions  : (44, 3) float  on the target surface, in the target's own units and frame
     confidence : (44,) float in [0, 1]; below 0.5 means "check this one"
-    sources    : (44,) which path placed each one ("detector", "detector+fit", "fit")
+    sources    : (44,) which path placed each one ("detector", "detector+fit", "fit", "geometry")
     detection  : the view search result (468 detector points on the surface, the view...),
                  None when no view found a face or the detector was off
     seconds    : wall time of the proposal
@@ -255,10 +259,26 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     t0 = time.perf_counter()
     fit = landmark_fit(surface, template, detected, detected_confidence ** 2)
     positions, confidence, sources = combine_landmarks(detected, detected_confidence, fit)
+    positions, sources = _nose_tip_on_geometry(mesh, surface, positions, sources, template)
     log += (_fit_line(fit, time.perf_counter() - t0),)
     return LandmarkProposal(names=names, positions=positions, confidence=confidence, sources=sources,
                             detection=detection, seconds=time.perf_counter() - start, report=log, fit=fit,
                             detector_positions=detected)
+
+
+def _nose_tip_on_geometry(mesh: Mesh, surface, positions, sources, template):
+    """The proposal's nose tip moved to the nose's most protruding part, snapped onto the surface
+    (:func:`faceapp.core.landmark_fit.nose_tip_on_geometry`): (positions (44, 3), sources)."""
+    from faceapp.core.landmark_fit import SOURCE_GEOMETRY, nose_tip_on_geometry
+
+    nose = template.landmark_names.index(NOSE_TIP)
+    tip = nose_tip_on_geometry(mesh.vertices, positions, template.dense.landmark_positions(),
+                               template.dense.neutral, nose)
+    if tip is None:
+        return positions, sources
+    positions = positions.copy()
+    positions[nose] = surface.closest(tip[None]).points[0]
+    return positions, tuple(SOURCE_GEOMETRY if i == nose else s for i, s in enumerate(sources))
 
 
 def refine_proposal(mesh: Mesh, landmarks, fixed_names, *, surface=None, template=None):

@@ -6,7 +6,8 @@ surface; then fits the template to them (unsure ones hardly pull) and reads the 
 the fit (:mod:`faceapp.pipeline.propose`). When no view shows a confident face (stylised or
 non-human faces, partial point clouds) the template is fitted from the target's geometry alone
 (symmetry plane, nose, width). Every landmark gets a ``confidence`` in [0, 1] (below 0.5: check
-it) and a ``source`` ("detector+fit", "fit", or "detector" with ``--detector-only``) in the
+it) and a ``source`` ("detector+fit", "fit", "geometry" for the nose tip moved to the nose's
+most protruding part, or "detector" with ``--detector-only``) in the
 standard landmark file. Works on any mesh or point cloud faceapp reads, in any units and
 orientation.
 """

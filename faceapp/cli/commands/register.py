@@ -8,7 +8,7 @@ template conformed to the target, template vertex order), ``conformed_coarse.ply
 landmarks, registration: iterations, fit error as fractions of face size, flipped triangles,
 status, warnings; timings). ``--landmarks auto`` proposes the landmarks first
 (:func:`faceapp.pipeline.propose.resolve_landmarks`); the report's ``landmarks`` then records
-the method, each landmark's source ("detector+fit", "fit") and confidence, and the flagged
+the method, each landmark's source ("detector+fit", "fit", "geometry") and confidence, and the flagged
 ones. Exit code 0 also for a fit flagged ``"status": "failed"`` (the report and the printed
 summary say why); 1 for input it refuses (with the reason).
 """
