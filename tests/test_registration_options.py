@@ -122,6 +122,12 @@ def test_proposed_landmarks_weigh_less_than_placed_ones(case, template):
     assert placed.report["landmarks"]["weights"] is None
     assert proposed.report["landmarks"]["weights"]["mean"] == pytest.approx(0.25)
     assert not np.allclose(placed.result.coarse, proposed.result.coarse)
+    # a proposal the user corrected: the landmark he moved (source "user") weighs fully
+    sources = ("detector+fit",) * (len(names) - 1) + ("user",)
+    corrected = run_registration(case.mesh, LandmarkSet(names, case.landmarks, confidence=np.ones(len(names)),
+                                                        sources=sources), options, template)
+    weights = corrected.report["landmarks"]["weights"]
+    assert weights["below_one"] == len(names) - 1 and weights["mean"] == pytest.approx((0.25 * 43 + 1) / 44)
 
 
 

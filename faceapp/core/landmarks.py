@@ -12,6 +12,9 @@ import numpy as np
 from faceapp.core.types import FloatArray
 from faceapp.errors import LandmarkError
 
+#: the source of a landmark the user placed, moved or confirmed (the registration weighs it fully)
+SOURCE_USER = "user"
+
 
 @dataclass(frozen=True, eq=False)
 class LandmarkSet:
@@ -90,6 +93,14 @@ class LandmarkSet:
     def as_dict(self) -> dict[str, FloatArray]:
         return {n: self.positions[i].copy() for i, n in enumerate(self.names)}
 
+    def proposed_confidence(self) -> dict[str, float] | None:
+        """{name: confidence} of the landmarks still as proposed (not the user's), or None when
+        the set carries no confidence (every landmark placed by hand)."""
+        if self.confidence is None:
+            return None
+        sources = self.sources or ("",) * len(self.names)
+        return {n: float(c) for n, c, s in zip(self.names, self.confidence, sources) if s != SOURCE_USER}
+
     # ------------------------------------------------------------------ edits (new sets)
     def with_position(self, name: str, xyz, confidence: float | None = None, source: str | None = None) -> "LandmarkSet":
         """A set with ``name`` placed at ``xyz`` (added at the end if new)."""
@@ -106,7 +117,7 @@ class LandmarkSet:
             if conf is not None:
                 conf[i] = 1.0 if confidence is None else confidence
             if sources is not None:
-                sources[i] = source or "user"
+                sources[i] = source or SOURCE_USER
         else:
             names.append(name)
             positions = np.vstack([positions, xyz])
@@ -114,8 +125,8 @@ class LandmarkSet:
                 base = conf if conf is not None else np.ones(len(self.names))
                 conf = np.append(base, 1.0 if confidence is None else confidence)
             if sources is not None or source is not None:
-                base_sources = sources if sources is not None else ["user"] * len(self.names)
-                sources = base_sources + [source or "user"]
+                base_sources = sources if sources is not None else [SOURCE_USER] * len(self.names)
+                sources = base_sources + [source or SOURCE_USER]
         return replace(self, names=tuple(names), positions=positions, confidence=conf,
                        sources=None if sources is None else tuple(sources))
 

@@ -390,13 +390,14 @@ class RegistrationResult:
     head_choice: dict | None = None
 
 
-def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1.0) -> FloatArray:
+def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1.0, placed=None) -> FloatArray:
     """(k,) float: the weight of each landmark's term given its confidence (k,) in [0, 1].
 
     ``weight = scale * clip(confidence, 0, 1) ** 2``, at least ``floor``: a landmark proposed
     with confidence 0.5 pulls a quarter as hard as a sure one, and none is ignored entirely (a
     registration needs all 44 to orient the template). NaN confidences count as 1 (unknown: as a
     placed landmark). ``scale`` is :attr:`RegistrationOptions.proposed_landmark_weight`.
+    placed : (k,) bool, optional: landmarks the user placed, moved or confirmed weigh 1
     """
     c = np.asarray(confidence, dtype=np.float64).reshape(-1)
     if not 0 <= floor <= 1:
@@ -404,7 +405,8 @@ def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1
     if not (np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be positive, got {scale}")
     c = np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), 1.0)
-    return np.maximum(scale * c * c, floor)
+    weights = np.maximum(scale * c * c, floor)
+    return weights if placed is None else np.where(np.asarray(placed, dtype=bool).reshape(-1), 1.0, weights)
 
 
 # ---------------------------------------------------------------------- operators

@@ -893,11 +893,7 @@ class MainWindow(QMainWindow):
         except FaceappError as error:
             self.show_error("Cannot load landmarks", error_text(error))
             return False
-        confidence = None
-        if landmarks.confidence is not None:
-            sources = landmarks.sources or ("",) * len(landmarks)
-            confidence = {n: float(c) for n, c, s in zip(landmarks.names, landmarks.confidence, sources) if s != "user"}
-        self.project.landmarks.set_all(landmarks.as_dict(), confidence, label="load landmarks")
+        self.project.landmarks.set_all(landmarks.as_dict(), landmarks.proposed_confidence(), label="load landmarks")
         self.statusBar().showMessage(f"Loaded {len(landmarks)} landmarks from {Path(path).name}", 5000)
         return True
 

@@ -36,9 +36,9 @@ import numpy as np
 from faceapp.core.landmark_detection import (DetectionResult, NoFaceFoundError, Observation, OrthoView,
                                              map_landmarks, search_views)
 from faceapp.core.landmark_fit import SOURCE_DETECTOR, SOURCE_FIT, LandmarkFit
+from faceapp.core.landmarks import SOURCE_USER
 from faceapp.core.mesh import Mesh
 
-SOURCE_USER = "user"
 #: the landmark the proposal moves onto the geometry after the fit (the nose's most protruding part)
 NOSE_TIP = "nose_tip"
 CHECK_BELOW = 0.5

@@ -191,10 +191,12 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     use_confidence : when ``landmarks.confidence`` is set, weight each landmark's term by it
                 (:func:`faceapp.core.nonrigid.landmark_confidence_weights`: confidence squared times
                 ``options.proposed_landmark_weight``, at least ``options.confidence_floor``), so
-                proposed landmarks pull less than placed ones, and uncertain ones least
+                proposed landmarks pull less than placed ones (source "user": weight 1), and
+                uncertain ones least
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.core.landmarks import SOURCE_USER
     from faceapp.core.nonrigid import RegistrationOptions, landmark_confidence_weights, register_iter
 
     started = time.perf_counter()
@@ -219,8 +221,10 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     weights = None
     if use_confidence and landmarks.confidence is not None:
         lookup = dict(zip(landmarks.names, landmarks.confidence))
+        by_user = set() if landmarks.sources is None else {
+            n for n, source in zip(landmarks.names, landmarks.sources) if source == SOURCE_USER}
         weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor,
-                                              options.proposed_landmark_weight)
+                                              options.proposed_landmark_weight, [n in by_user for n in names])
     result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
 
     t0 = time.perf_counter()

@@ -269,7 +269,8 @@ class Project:
     def landmark_set(self):
         """The placed landmarks as a :class:`faceapp.core.landmarks.LandmarkSet` (what landmark
         files and the registration take); proposed ones keep their confidence, source "detector"."""
-        from faceapp.core.landmarks import LandmarkSet
+        from faceapp.core.landmark_fit import SOURCE_DETECTOR
+        from faceapp.core.landmarks import SOURCE_USER, LandmarkSet
 
         editor = self.landmarks
         placed = editor.placed()
@@ -277,7 +278,7 @@ class Project:
         has_confidence = any(c is not None for c in confidence)
         return LandmarkSet(names=tuple(placed), positions=np.array([editor.position(n) for n in placed]).reshape(-1, 3),
                            confidence=[1.0 if c is None else c for c in confidence] if has_confidence else None,
-                           sources=tuple("user" if c is None else "detector" for c in confidence)
+                           sources=tuple(SOURCE_USER if c is None else SOURCE_DETECTOR for c in confidence)
                            if has_confidence else None)
 
     def to_data(self, extras: dict | None = None):
@@ -331,13 +332,8 @@ class Project:
         unknown = [n for n in data.landmarks.names if n not in self.landmarks.names]
         if unknown:
             raise ProjectError(f"the project has landmarks this template does not know: {', '.join(unknown)}")
-        confidence = None
-        if data.landmarks.confidence is not None:
-            sources = data.landmarks.sources or ("detector",) * len(data.landmarks)
-            confidence = {n: float(c) for n, c, s in zip(data.landmarks.names, data.landmarks.confidence, sources)
-                          if s != "user"}
         try:
-            self.landmarks.set_all(data.landmarks.as_dict(), confidence, record=False)
+            self.landmarks.set_all(data.landmarks.as_dict(), data.landmarks.proposed_confidence(), record=False)
             if data.current_landmark in self.landmarks.names:
                 self.landmarks.select(data.current_landmark)
         except LandmarkError as error:
