@@ -543,6 +543,23 @@ def test_export_a_glb_through_the_dialog_matches_the_cli_path(fitted, tmp_path):
     dialog.close()
 
 
+def test_a_transfer_too_big_for_the_memory_shows_why_and_keeps_the_expressions(fitted, monkeypatch):
+    """Every shape on every vertex of a multi-million-vertex scan can exceed the machine's memory:
+    the window says so in one line (it had been killed by the system) and keeps what it had."""
+    import faceapp.pipeline.transfer as transfer_stage
+
+    win, _ = fitted
+    before = win.project.expression_deltas
+    monkeypatch.setattr(transfer_stage, "JOB_BYTES_PER_VERTEX_SHAPE", 10 ** 12)
+    with DialogAnswer() as answers:
+        win.start_transfer()
+        wait_until(lambda: not win.transfer_running, timeout=120)
+        wait_until(lambda: answers.texts, timeout=10)
+    assert len(answers.texts) == 1 and "\n" not in answers.texts[0]
+    assert "would need about" in answers.texts[0] and "decimate the target" in answers.texts[0]
+    assert win.isVisible() and win.project.expression_deltas is before
+
+
 def test_export_cancel_and_failure_leave_nothing(fitted, tmp_path):
     win, _ = fitted
     dialog = win.open_export_dialog()
