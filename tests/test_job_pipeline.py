@@ -228,6 +228,25 @@ def test_auto_landmarks_are_proposed_and_written(canonical, template, tmp_path):
     assert report["registration"]["status"] == "ok"
 
 
+def test_auto_landmarks_and_the_registration_share_one_surface_index(canonical, template, tmp_path, monkeypatch):
+    """The proposal's index of the target serves the registration too (10 s each on a 3M-vertex scan)."""
+    from faceapp.core.correspondence import SurfaceIndex
+
+    built = []
+    original = SurfaceIndex.from_mesh.__func__
+
+    def counting(cls, mesh, **options):
+        built.append(mesh.n_vertices)
+        return original(cls, mesh, **options)
+
+    monkeypatch.setattr(SurfaceIndex, "from_mesh", classmethod(counting))
+    target, _ = canonical
+    result = run_job(JobSettings(target=target, landmarks="auto", out_dir=tmp_path / "auto", exports=("shapes",)),
+                     template=template)
+    assert result.report["registration"]["status"] == "ok"
+    assert built == [468]
+
+
 def test_errors_of_the_job_are_faceapp_errors(template, canonical, tmp_path):
     target, landmarks = canonical
     with pytest.raises(MeshLoadError):

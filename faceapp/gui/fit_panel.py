@@ -369,6 +369,7 @@ class FitPanel(QWidget):
         from faceapp.pipeline.register import register_target
 
         self.worker = start_worker(register_target, window.target, landmarks, self.project.options, window.template,
+                                   surface=window.built_surface_index(),
                                    on_yield=self._on_step, on_return=self._on_done, on_error=self._on_error,
                                    on_abort=self._on_abort, on_finish=self._on_finish)
         self._job_target = window.target

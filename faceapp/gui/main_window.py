@@ -824,9 +824,14 @@ class MainWindow(QMainWindow):
             editor.remove(name)
             self.statusBar().showMessage(f"Removed {name}", 3000)
 
+    def built_surface_index(self):
+        """The target's SurfaceIndex if :meth:`surface_index` has built it already, else None (a
+        fit then builds its own in its worker thread instead of blocking the window)."""
+        return self._surface if getattr(self, "_surface_for", None) is self.target else None
+
     def surface_index(self):
         """The target's SurfaceIndex (built once per target) for snapping points onto it."""
-        if getattr(self, "_surface_for", None) is not self.target:
+        if self.built_surface_index() is None:
             from faceapp.core.correspondence import SurfaceIndex
 
             self._surface = SurfaceIndex.from_mesh(self.target.mesh)

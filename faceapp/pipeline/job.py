@@ -397,7 +397,12 @@ def _landmarks_stage(job: _Job, state: dict, given: bool) -> str:
         state["landmarks"] = landmarks
         job.report["landmarks"] = {"source": "given", "path": None, "count": len(landmarks)}
         return "given"
-    landmarks, info = resolve_job_landmarks(state["target"], spec, template)
+    surface = None
+    if str(spec).strip().lower() == "auto":      # the proposal's surface index serves the registration too
+        from faceapp.core.correspondence import SurfaceIndex
+
+        surface = state["surface"] = SurfaceIndex.from_mesh(state["target"].mesh)
+    landmarks, info = resolve_job_landmarks(state["target"], spec, template, surface=surface)
     state["landmarks"] = landmarks
     job.report["landmarks"] = info
     if info["source"] == "auto":
@@ -415,8 +420,10 @@ def auto_landmarks_available() -> bool:
     return callable(getattr(propose, "resolve_landmarks", None))
 
 
-def resolve_job_landmarks(target, spec, template):
+def resolve_job_landmarks(target, spec, template, surface=None):
     """(LandmarkSet, report section) of a landmark spec: a file, or "auto".
+
+    surface : the target's SurfaceIndex for the proposal (built by it when None)
 
     ``"auto"`` goes through :func:`faceapp.pipeline.propose.resolve_landmarks` (the automatic
     proposal); were that missing, "auto" is refused with a LandmarkError saying so. The report
@@ -433,7 +440,7 @@ def resolve_job_landmarks(target, spec, template):
                                 "give the target's landmark file (faceapp landmarks TARGET proposes one)")
         from faceapp.pipeline.propose import resolve_landmarks
 
-        landmarks = resolve_landmarks(target, "auto", template=template)
+        landmarks = resolve_landmarks(target, "auto", template=template, surface=surface)
         info = {"source": "auto", "path": LANDMARKS_NAME, "count": len(landmarks)}
     else:
         landmarks = read_landmarks(spec, known_names=template.landmark_names)
@@ -459,7 +466,8 @@ def _register_stage(job: _Job, state: dict, given: bool) -> str:
         expected = 1 + sum(step["max_iterations"] for step in _schedule(options))
         generator = register_target(state["target"], state["landmarks"], options, template,
                                     load_seconds=job.timings.get("load", 0.0),
-                                    landmarks_path=job.report["landmarks"].get("path"))
+                                    landmarks_path=job.report["landmarks"].get("path"),
+                                    surface=state.pop("surface", None))     # released after the fit
         count = 0
 
         def on_step(step):

@@ -181,7 +181,7 @@ def template_to_target(vertices: np.ndarray, index) -> tuple[np.ndarray, np.ndar
 
 
 def register_target(target, landmarks, options=None, template=None, *, load_seconds: float = 0.0,
-                    landmarks_path=None, use_confidence: bool = True):
+                    landmarks_path=None, use_confidence: bool = True, surface=None):
     """Validate, register and measure; a generator of RegistrationSteps returning a TargetRegistration.
 
     target    : faceapp.io.meshes.LoadedMesh, faceapp.pipeline.target.Target or faceapp.core.mesh.Mesh
@@ -193,6 +193,9 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
                 ``options.proposed_landmark_weight``, at least ``options.confidence_floor``), so
                 proposed landmarks pull less than placed ones (source "user": weight 1), and
                 uncertain ones least
+    surface   : the target's :class:`faceapp.core.correspondence.SurfaceIndex` when the caller has
+                built it already (the landmark proposal, the GUI's snapping; 10 s on a 3M-vertex
+                scan); built here when None
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
@@ -212,7 +215,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     t0 = time.perf_counter()
     if mesh.n_vertices == 0:
         raise RegistrationError("the target has no vertices")
-    index = SurfaceIndex.from_mesh(mesh)
+    index = SurfaceIndex.from_mesh(mesh) if surface is None else surface
     index_seconds = time.perf_counter() - t0
     warnings = list(check_target(mesh, positions, names, index))
     layout = layout_warning(template, positions)
