@@ -238,3 +238,23 @@ def test_a_face_only_scan_is_fitted_with_the_face_mask_alone(template):
     assert not result.head_fitted and result.head_coverage < 0.1
     mask = register(face_only, case.landmarks, template, RegistrationOptions(dense=False, coarse_extent="face"))
     np.testing.assert_array_equal(result.coarse, mask.coarse)
+
+
+def test_boundary_edge_flags_mark_the_edges_one_triangle_uses():
+    """A 3x3 grid has 12 boundary edges; an edge three triangles share (non-manifold) is not one;
+    a closed tetrahedron has none. Same answer as counting with numpy's unique."""
+    from faceapp.core.geometry import boundary_edge_flags, triangle_edge_pairs, unique_pairs
+
+    index = np.arange(16).reshape(4, 4)
+    a, b, c, d = index[:-1, :-1].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel(), index[:-1, 1:].ravel()
+    grid = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    flags = boundary_edge_flags(grid)
+    _, counts, inverse = unique_pairs(triangle_edge_pairs(grid))
+    np.testing.assert_array_equal(flags, (counts[inverse] == 1).reshape(3, -1).T)
+    assert flags.sum() == 12
+    fin = np.vstack([grid, [[0, 5, 16]]])                   # a third triangle on the inner edge 0-5
+    with_fin = boundary_edge_flags(fin)
+    assert with_fin[:len(grid)].sum() == 12 and with_fin[-1].tolist() == [False, True, True]
+    tetrahedron = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]])
+    assert not boundary_edge_flags(tetrahedron).any()
+    assert boundary_edge_flags(np.zeros((0, 3), int)).shape == (0, 3)

@@ -108,11 +108,6 @@ def surface_samples(vertices, triangles, count: int = DEFAULT_SAMPLES) -> tuple[
     return np.concatenate(points), np.concatenate(ids)
 
 
-def _edge_keys(a: IntArray, b: IntArray, n: int) -> IntArray:
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    return lo * np.int64(n) + hi
-
-
 def closest_barycentric(a, ab, ac, points) -> FloatArray:
     """(m, 3) float: barycentric coordinates of the closest point of each triangle to its point.
 
@@ -237,14 +232,12 @@ class SurfaceIndex:
 
     # ------------------------------------------------------------------ boundary
     def _mark_boundary(self) -> None:
+        from faceapp.core.geometry import boundary_edge_flags
+
         f = self.triangles
-        n = len(self.vertices)
-        keys = np.concatenate([_edge_keys(f[:, 0], f[:, 1], n), _edge_keys(f[:, 1], f[:, 2], n),
-                               _edge_keys(f[:, 2], f[:, 0], n)])
-        unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
         # edge k of triangle t joins corners k and k+1: it is a boundary edge when one triangle uses it
-        self.triangle_boundary_edge = (counts[inverse] == 1).reshape(3, -1).T.copy()
-        boundary = np.zeros(n, bool)
+        self.triangle_boundary_edge = boundary_edge_flags(f)
+        boundary = np.zeros(len(self.vertices), bool)
         edge_corners = [(0, 1), (1, 2), (2, 0)]
         for k, (a, b) in enumerate(edge_corners):
             on = self.triangle_boundary_edge[:, k]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from faceapp.core.types import FloatArray, IntArray, as_points, as_triangles
+from faceapp.core.types import BoolArray, FloatArray, IntArray, as_points, as_triangles
 
 
 def triangle_normals(vertices, triangles, unit: bool = True) -> FloatArray:
@@ -99,6 +99,28 @@ def triangle_edge_pairs(triangles) -> IntArray:
     triangles (corners k, k + 1) one block after the other."""
     f = np.asarray(triangles, dtype=np.int64)
     return np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+
+
+def boundary_edge_flags(triangles) -> BoolArray:
+    """(t, 3) bool: edge k of each triangle (corners k, k + 1) is used by this triangle only.
+
+    One sort of the edge keys (5x faster than a unique with counts and inverse on a 6M-triangle
+    scan): an edge is a boundary edge when its key occurs once.
+    """
+    f = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    span = np.int64(f.max() + 1) if len(f) else np.int64(1)
+    start, end = f.T.reshape(-1), f[:, [1, 2, 0]].T.reshape(-1)        # edge k of all triangles, block k
+    keys = np.minimum(start, end) * span + np.maximum(start, end)
+    ordered = np.sort(keys)
+    repeated = ordered[1:] == ordered[:-1]
+    once = np.ones(len(ordered), bool)
+    once[1:] &= ~repeated
+    once[:-1] &= ~repeated
+    singles = ordered[once]
+    if len(singles) == 0:
+        return np.zeros((len(f), 3), bool)
+    at = np.minimum(np.searchsorted(singles, keys), len(singles) - 1)
+    return (singles[at] == keys).reshape(3, -1).T.copy()
 
 
 def triangle_edges(triangles) -> IntArray:

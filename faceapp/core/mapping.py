@@ -36,7 +36,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from faceapp.core.geometry import triangle_edge_pairs, triangle_edges, unique_pairs
+from faceapp.core.geometry import boundary_edge_flags, triangle_edges
 from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points, as_triangles
 
 #: a template vertex is on one lip/lid when the other one is this many times farther (geodesic)
@@ -336,12 +336,6 @@ class _TemplateSurface:
             landed[missing] = LANDED_CLOSEST
             cos[missing] = np.einsum("ij,ij->i", normals[missing], self.normals[tri[missing]])
         return _Landing(self.subset[tri], bary, dist, landed, on_border, cos)
-
-
-def boundary_edge_flags(triangles) -> BoolArray:
-    """(t, 3) bool: edge k of each triangle (corners k, k+1) is used by this triangle only."""
-    _, counts, inverse = unique_pairs(triangle_edge_pairs(triangles))
-    return (counts[inverse] == 1).reshape(3, -1).T.copy()
 
 
 def _edge_graph(vertices, triangles):
