@@ -287,11 +287,17 @@ def test_resolve_landmarks_reads_a_file_or_proposes(identity, template, tmp_path
 
 
 @pytest.mark.slow
-def test_cli_register_auto_reports_the_path_of_every_landmark(tmp_path, target_file, template):
+def test_cli_register_auto_reports_the_path_of_every_landmark(tmp_path, target_file, template, monkeypatch):
     """``faceapp register TARGET --landmarks auto`` proposes, fits and writes a report that says
-    how each landmark was found (measured ~15 s: proposal ~3 s, registration ~10 s under load)."""
+    how each landmark was found (measured ~15 s: proposal ~3 s, registration ~10 s under load).
+    The proposal and the fit share one surface index of the target."""
     from faceapp.cli.main import main
+    from faceapp.core.correspondence import SurfaceIndex
 
+    built = []
+    original = SurfaceIndex.from_mesh.__func__
+    monkeypatch.setattr(SurfaceIndex, "from_mesh",
+                        classmethod(lambda cls, mesh, **o: built.append(mesh.n_vertices) or original(cls, mesh, **o)))
     out = tmp_path / "walt"
     assert main(["register", str(target_file("walt-head")), "--landmarks", "auto", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
@@ -306,3 +312,4 @@ def test_cli_register_auto_reports_the_path_of_every_landmark(tmp_path, target_f
     assert report["registration"]["status"] == "ok"
     assert report["timings_s"]["landmarks"] > 0
     assert (out / "conformed.ply").exists()
+    assert len(built) == 1

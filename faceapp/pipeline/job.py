@@ -397,11 +397,9 @@ def _landmarks_stage(job: _Job, state: dict, given: bool) -> str:
         state["landmarks"] = landmarks
         job.report["landmarks"] = {"source": "given", "path": None, "count": len(landmarks)}
         return "given"
-    surface = None
-    if str(spec).strip().lower() == "auto":      # the proposal's surface index serves the registration too
-        from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.pipeline.propose import proposal_surface
 
-        surface = state["surface"] = SurfaceIndex.from_mesh(state["target"].mesh)
+    surface = state["surface"] = proposal_surface(state["target"], spec)   # serves the registration too
     landmarks, info = resolve_job_landmarks(state["target"], spec, template, surface=surface)
     state["landmarks"] = landmarks
     job.report["landmarks"] = info
@@ -423,18 +421,17 @@ def auto_landmarks_available() -> bool:
 def resolve_job_landmarks(target, spec, template, surface=None):
     """(LandmarkSet, report section) of a landmark spec: a file, or "auto".
 
-    surface : the target's SurfaceIndex for the proposal (built by it when None)
-
     ``"auto"`` goes through :func:`faceapp.pipeline.propose.resolve_landmarks` (the automatic
     proposal); were that missing, "auto" is refused with a LandmarkError saying so. The report
     section gets the proposal's per-landmark provenance (``landmark_report``) when available.
+    surface : the target's SurfaceIndex for the proposal (built by it when None)
     """
     from faceapp.errors import LandmarkError
     from faceapp.io.landmarks import read_landmarks
+    from faceapp.pipeline.propose import is_auto
 
-    auto = str(spec).strip().lower() == "auto"
     start = time.perf_counter()
-    if auto:
+    if is_auto(spec):
         if not auto_landmarks_available():
             raise LandmarkError("automatic landmarks ('auto') are not available in this version: "
                                 "give the target's landmark file (faceapp landmarks TARGET proposes one)")

@@ -337,6 +337,21 @@ def _mesh_of(target) -> Mesh:
     return target if isinstance(target, Mesh) else target.mesh
 
 
+def is_auto(spec) -> bool:
+    """Whether a ``--landmarks`` argument asks for the automatic proposal."""
+    return isinstance(spec, (str, Path)) and str(spec).strip().lower() == AUTO
+
+
+def proposal_surface(target, spec):
+    """The target's SurfaceIndex when ``spec`` asks for the proposal, else None: built once, it
+    serves the proposal and then the registration (10 s each on a 3M-vertex scan)."""
+    if not is_auto(spec):
+        return None
+    from faceapp.core.correspondence import SurfaceIndex
+
+    return SurfaceIndex.from_mesh(_mesh_of(target))
+
+
 def resolve_landmarks(target, spec, *, template=None, **propose_options):
     """The landmarks a job runs with: ``spec`` "auto" proposes them, anything else is a file.
 
@@ -349,7 +364,7 @@ def resolve_landmarks(target, spec, *, template=None, **propose_options):
         from faceapp.io.template import load_template
 
         template = load_template()
-    if isinstance(spec, str) and spec.strip().lower() == AUTO:
+    if is_auto(spec):
         return propose_landmarks(_mesh_of(target), template=template, **propose_options).landmark_set()
     from faceapp.io.landmarks import read_landmarks
 

@@ -41,7 +41,7 @@ def run(args) -> int:
     from faceapp.core.nonrigid import RegistrationOptions
     from faceapp.io.meshes import load_mesh
     from faceapp.io.template import load_template
-    from faceapp.pipeline.propose import landmark_report, resolve_landmarks
+    from faceapp.pipeline.propose import landmark_report, proposal_surface, resolve_landmarks
     from faceapp.pipeline.register import run_registration, write_registration
 
     started = time.perf_counter()
@@ -49,7 +49,8 @@ def run(args) -> int:
     loaded = load_mesh(args.target)
     load_seconds = time.perf_counter() - started
     propose_started = time.perf_counter()
-    landmarks = resolve_landmarks(loaded, args.landmarks, template=template)
+    surface = proposal_surface(loaded, args.landmarks)        # the proposal's index serves the fit too
+    landmarks = resolve_landmarks(loaded, args.landmarks, template=template, surface=surface)
     landmark_seconds = time.perf_counter() - propose_started
     options = RegistrationOptions()
     if args.smoothness:
@@ -63,7 +64,7 @@ def run(args) -> int:
               f"matched {100 * step.matched:5.1f}%", flush=True)
 
     registration = run_registration(loaded, landmarks, options, template, on_step=log if args.log else None,
-                                    load_seconds=load_seconds, landmarks_path=args.landmarks)
+                                    load_seconds=load_seconds, landmarks_path=args.landmarks, surface=surface)
     registration.report["landmarks"].update(landmark_report(landmarks))
     registration.report["timings_s"]["landmarks"] = landmark_seconds
     registration.report["timings_s"]["total"] += landmark_seconds
