@@ -31,6 +31,7 @@ def dense_copy(target: str, level: int, folder: Path) -> Path:
     import trimesh
 
     from faceapp import shared_data_dir
+    from faceapp.core.mesh import Mesh
     from faceapp.io.meshes import load_mesh, save_mesh
 
     source = next(p for p in sorted((shared_data_dir() / "targets" / target).iterdir())
@@ -39,8 +40,6 @@ def dense_copy(target: str, level: int, folder: Path) -> Path:
     vertices, triangles = mesh.vertices, mesh.triangles
     for _ in range(level):
         vertices, triangles = trimesh.remesh.subdivide(vertices, triangles)
-    from faceapp.core.mesh import Mesh
-
     path = folder / f"{target}_x{4 ** level}.ply"
     save_mesh(Mesh.from_triangles(vertices, triangles), path, binary=True)
     return path
