@@ -12,6 +12,12 @@ For every method and case, over the 55 source shapes:
             scores 1.0), on the conformed template (``tpl``) and on the target's face vertices
             after the movement mapping (``map``);
 - ``p95``/``p99`` of |error| divided by the shape's largest true displacement (mapped);
+- ``folds`` ``tpl``: triangles of the conformed template the 55 shapes turn over beyond what
+            each source shape turns itself (summed over shapes); ``tgt``: the target's own
+            triangles they turn over beyond the template shape's under them; each as transferred
+            and (after ">") after the pipeline's unfolding (``faceapp.pipeline.transfer.
+            unfold_shapes`` and ``unfold_target``); ``rel unf`` is ``rel map`` after both
+            unfoldings (what the pipeline delivers, but for the lid closure);
 - ``blink`` the lid gap left by eyeBlink_L/R as a fraction of the neutral gap (conformed
             template; mean of both eyes), as transferred and (``closed``) after the pipeline's
             lid-closure correction;
@@ -54,10 +60,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import ground_truth as gt  # noqa: E402
 
 from faceapp.core import quality  # noqa: E402
+from faceapp.core.folds import area_ratio_lookup, unfold_deviations  # noqa: E402
 from faceapp.core.mapping import mesh_movement_map  # noqa: E402
 from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E402
 from faceapp.io.template import load_template  # noqa: E402
-from faceapp.pipeline.transfer import lid_closure  # noqa: E402
+from faceapp.pipeline.transfer import NEAR_FOLDS, lid_closure, unfold_shapes, unfold_target  # noqa: E402
 
 #: method label -> (transfer method, options); a "-abs" suffix adds the absolute expression scale
 METHOD_VARIANTS = {
@@ -196,23 +203,30 @@ def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) 
     mesh.vertex_normal_estimate, mesh.components, mesh.edges                 # the target's own, once
     conformed = case.true_positions["dense"]
     source = np.asarray(level.deviations, dtype=np.float64)
-    print(f"{case_name}: {mesh.n_vertices} target vertices, {len(source)} shapes; best of {repeats}")
-    print(f"{'method':14s} {'transfer s':>10s} {'mapping s':>10s} {'total s':>8s} {'cpu s':>7s} {'map s/Mv':>9s}")
+    names = tuple(level.shape_names)
+    print(f"{case_name}: {mesh.n_vertices} target vertices, {len(source)} shapes; best of {repeats}; unfold: "
+          "the template's and the target's (faceapp.pipeline.transfer.unfold_shapes, unfold_target)")
+    print(f"{'method':14s} {'transfer s':>10s} {'unfold s':>9s} {'mapping s':>10s} {'total s':>8s} {'cpu s':>7s} "
+          f"{'map s/Mv':>9s}")
     for label in (m for m in methods if m != ORACLE):                       # the oracle is no method to time
         method, options = METHOD_VARIANTS[label]
         best = None
         for _ in range(repeats):
             c0, w0 = time.process_time(), time.perf_counter()
             deltas = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options).apply(source)
+            wu = time.perf_counter()
+            deltas, _ = unfold_shapes(deltas, names, conformed, template, source)      # as the pipeline does
             w1 = time.perf_counter()
             movement = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
                                          template_neutral=level.neutral, face_size=case.face_size)
-            movement.apply(deltas, dtype=np.float32)                          # as the pipeline does
-            w2, c2 = time.perf_counter(), time.process_time()
-            run = (w1 - w0, w2 - w1, w2 - w0, c2 - c0)
-            best = run if best is None or run[2] < best[2] else best
-        print(f"{label:14s} {best[0]:10.3f} {best[1]:10.3f} {best[2]:8.3f} {best[3]:7.2f} "
-              f"{best[1] / mesh.n_vertices * 1e6:9.1f}")
+            mapped = movement.apply(deltas, dtype=np.float32)
+            w2 = time.perf_counter()
+            unfold_target(mesh, mapped, movement, conformed, deltas, level.triangles, names)
+            w3, c3 = time.perf_counter(), time.process_time()
+            run = (wu - w0, w1 - wu + w3 - w2, w2 - w1, w3 - w0, c3 - c0)
+            best = run if best is None or run[3] < best[3] else best
+        print(f"{label:14s} {best[0]:10.3f} {best[1]:9.3f} {best[2]:10.3f} {best[3]:8.3f} {best[4]:7.2f} "
+              f"{best[2] / mesh.n_vertices * 1e6:9.1f}")
     return 0
 
 
@@ -234,10 +248,12 @@ def main(argv=None) -> int:
     names = list(level.shape_names)
     source = np.asarray(level.deviations, dtype=np.float64)
     ict = ict_shape_deviations(names)
+    source_ratios = area_ratio_lookup(level.neutral, source, level.triangles, NEAR_FOLDS)
     case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
     rows, frames = [], {}
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
-          f"{'blink':>6s} {'closed':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}", flush=True)
+          f"{'rel unf':>8s} {'folds tpl':>9s} {'folds tgt':>9s} {'blink':>6s} {'closed':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}",
+          flush=True)
     for case_name in case_names:
         case = gt.make_case(case_name, template)
         truth = Truth(case, template, source, ict)
@@ -261,31 +277,46 @@ def main(argv=None) -> int:
             rel_tpl = relative_errors(deviations, truth.template)[0]
             mapped = movement.apply(deviations)[:, truth.face]
             rel_map, p95, p99 = relative_errors(mapped, truth.target)
+            unfolded, folds = unfold_deviations(conformed, deviations, level.triangles, source_ratios)
+            mapped_unfolded = movement.apply(unfolded)
+            target_folds = {"triangles": 0, "remaining": 0}
+            if not case.mesh.is_points:
+                mapped_unfolded, target_folds = unfold_target(case.mesh, mapped_unfolded, movement, conformed,
+                                                              unfolded, level.triangles, names)
+            rel_unf = relative_errors(mapped_unfolded[:, truth.face], truth.target)[0]
             blink = blink_remaining(conformed, deviations, level, names)
             closed = deviations.copy()
             lid_closure(closed, names, conformed, template, case.face_size)
             blink_closed = blink_remaining(conformed, closed, level, names)
             row = {"case": case_name, "group": group_of(case_name), "method": label, "rel_tpl": rel_tpl.mean(),
                    "rel_map": rel_map.mean(), "p95": p95.mean(), "p99": p99.mean(), "p99_max": p99.max(),
+                   "rel_unf": rel_unf.mean(), "folds": int(folds["before"].sum()),
+                   "folds_after": int(folds["after"].sum()), "target_folds": target_folds["triangles"],
+                   "target_folds_after": target_folds["remaining"],
                    "blink": blink, "blink_closed": blink_closed, "per_shape": per_shape,
                    "map_s": map_seconds, "vertices": case.mesh.n_vertices, "registration_s": reg_seconds}
             rows.append(row)
             print(f"{case_name:24s} {label:14s} {row['rel_tpl']:8.4f} {row['rel_map']:8.4f} {row['p95']:8.4f} "
-                  f"{row['p99']:8.4f} {blink:6.3f} {blink_closed:6.3f} {1000 * per_shape:9.2f} {map_seconds:7.2f} "
+                  f"{row['p99']:8.4f} {row['rel_unf']:8.4f} {row['folds']:4d}>{row['folds_after']:<4d} "
+                  f"{row['target_folds']:4d}>{row['target_folds_after']:<4d} "
+                  f"{blink:6.3f} {blink_closed:6.3f} {1000 * per_shape:9.2f} {map_seconds:7.2f} "
                   f"{case.mesh.n_vertices:7d}", flush=True)
     print()
     print("summary (mean over the cases of each group; rel = relative error of the mapped target)")
     print(f"{'group':20s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p99 map':>8s} {'p99 worst':>9s} "
-          f"{'blink':>6s} {'closed':>6s}")
+          f"{'rel unf':>8s} {'folds tpl':>11s} {'folds tgt':>11s} {'blink':>6s} {'closed':>6s}")
     for group, title in GROUPS.items():
         for label in methods:
             sel = [r for r in rows if r["group"] == group and r["method"] == label]
             if not sel:
                 continue
-            mean = {k: float(np.mean([r[k] for r in sel])) for k in ("rel_tpl", "rel_map", "p99", "blink", "blink_closed")}
+            mean = {k: float(np.mean([r[k] for r in sel]))
+                    for k in ("rel_tpl", "rel_map", "p99", "rel_unf", "blink", "blink_closed")}
             worst = max(r["p99_max"] for r in sel)
+            folds = f"{sum(r['folds'] for r in sel)}>{sum(r['folds_after'] for r in sel)}"
+            target_folds = f"{sum(r['target_folds'] for r in sel)}>{sum(r['target_folds_after'] for r in sel)}"
             print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
-                  f"{worst:9.4f} {mean['blink']:6.3f} {mean['blink_closed']:6.3f}")
+                  f"{worst:9.4f} {mean['rel_unf']:8.4f} {folds:>11s} {target_folds:>11s} {mean['blink']:6.3f} {mean['blink_closed']:6.3f}")
     faces = sorted({gt.CASES[r["case"]][0] for r in rows})
     print()
     print("by identity (mean rel map over its cases; faces C and E are 10% smaller / 14% larger than the "

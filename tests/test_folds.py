@@ -80,3 +80,91 @@ def test_registration_of_a_sculpted_bust_ends_with_no_folds(target_file):
     assert after["fit_error"]["mean"] == pytest.approx(before["fit_error"]["mean"], abs=2e-4)
     moved = np.linalg.norm(fixed.result.dense - kept.result.dense, axis=1) / after["face_size"]
     assert moved.max() < 0.01 and np.count_nonzero(moved > 1e-9) < 0.05 * len(moved)
+
+
+def _pushed_deviation(rest, tri, amount=2.5):
+    """(v, 3) a deviation that pushes the grid's centre vertex past its neighbours, and that vertex."""
+    centre = 7 * 15 + 7
+    d = np.zeros_like(rest)
+    d[centre] = [amount / 14, 0.3 / 14, 0.0]
+    return d, centre
+
+
+def test_a_shape_that_folds_the_mesh_is_opened_by_a_small_local_change():
+    from faceapp.core.folds import area_ratios, unfold_deviations
+
+    rest, tri = _grid()
+    folding, centre = _pushed_deviation(rest, tri)
+    gentle = 0.02 * np.sin(rest[:, [1, 0, 2]] * 3)                     # folds nothing
+    deviations = np.stack([folding, gentle, np.zeros_like(rest)]).astype(np.float32)
+    assert (area_ratios(rest, deviations, tri)[0] <= 0).sum() > 0
+    fixed, info = unfold_deviations(rest, deviations, tri)
+    assert fixed.dtype == np.float32 and fixed.shape == deviations.shape
+    assert info["before"][0] > 0 and list(info["before"][1:]) == [0, 0]
+    assert list(info["after"]) == [0, 0, 0]
+    assert (area_ratios(rest, fixed, tri)[0] > 0).all()
+    np.testing.assert_array_equal(fixed[1:], deviations[1:])           # what does not fold is untouched
+    change = np.linalg.norm(fixed[0] - deviations[0], axis=1)
+    far = np.linalg.norm(rest - rest[centre], axis=1) > 6 / 14
+    assert change[far].max() == 0.0 and info["moved"][0] == np.count_nonzero(change > 1e-9)
+    # the shape still moves the vertex most of the way
+    assert np.linalg.norm(fixed[0, centre]) > 0.5 * np.linalg.norm(deviations[0, centre])
+
+
+def test_a_fold_the_source_shape_has_itself_is_kept():
+    from faceapp.core.folds import area_ratio_lookup, unfold_deviations
+
+    rest, tri = _grid()
+    folding, _ = _pushed_deviation(rest, tri)
+    turned = np.deg2rad(30)
+    source_neutral = rest @ np.array([[np.cos(turned), -np.sin(turned), 0], [np.sin(turned), np.cos(turned), 0],
+                                      [0, 0, 1]]).T * 7.0               # another frame and size: ratios do not care
+    source = np.stack([folding @ np.array([[np.cos(turned), -np.sin(turned), 0],
+                                           [np.sin(turned), np.cos(turned), 0], [0, 0, 1]]).T * 7.0])
+    same, info = unfold_deviations(rest, folding[None], tri, area_ratio_lookup(source_neutral, source, tri))
+    np.testing.assert_array_equal(same, folding[None])
+    assert list(info["before"]) == [0]
+    # a source that folds less: only the folds beyond its own are opened
+    from faceapp.core.folds import area_ratios
+
+    mild, _ = _pushed_deviation(rest, tri, amount=1.2)
+    own = area_ratios(rest, mild[None], tri)[0] <= 0
+    assert 0 < own.sum() < (area_ratios(rest, folding[None], tri)[0] <= 0).sum()
+    fixed, info = unfold_deviations(rest, folding[None], tri, area_ratio_lookup(rest, mild[None], tri))
+    after = area_ratios(rest, fixed, tri)[0] <= 0
+    assert info["before"][0] == 1 and info["after"][0] == 0 and not (after & ~own).any()
+    with pytest.raises(ValueError, match="reference has 2 shapes"):
+        unfold_deviations(rest, folding[None], tri, area_ratio_lookup(rest, np.stack([mild, mild]), tri))
+    with pytest.raises(ValueError, match="deviations must have shape"):
+        unfold_deviations(rest, folding, tri)
+
+
+@pytest.mark.slow
+def test_expressions_on_a_sculpted_head_add_no_folds(target_file):
+    """walt-head: the transfer and the mapping turned over some eighty triangles beyond the source
+    shapes' own (mouth corners, lids, nostrils); the pipeline's unfolding leaves none, by changes
+    small against each shape's motion."""
+    from pathlib import Path
+
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.io.template import load_template
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import transfer_to_target
+
+    template = load_template()
+    mesh = load_mesh(target_file("walt-head")).mesh
+    landmarks = read_landmarks(Path(__file__).parent / "data" / "landmarks" / "walt-head.json",
+                               known_names=template.landmark_names)
+    fit = run_registration(mesh, landmarks, None, template).result
+    plain = transfer_to_target(mesh, fit.dense, template, face_size=fit.face_size, unfold=False)
+    unfolded = transfer_to_target(mesh, fit.dense, template, face_size=fit.face_size)
+    folds = unfolded.quality["folds_removed"]
+    assert folds["template"]["triangles"] > 5 and folds["target"]["triangles"] > 30       # measured 12, 71
+    assert folds["template"]["remaining"] == 0 and folds["target"]["remaining"] == 0
+    before = plain.quality["flipped_triangles"]["total"]
+    after = unfolded.quality["flipped_triangles"]["total"]
+    assert after < 0.5 * before
+    change = np.linalg.norm(unfolded.target_deltas - plain.target_deltas, axis=2).max(axis=1) / fit.face_size
+    assert change.max() < 0.03 and np.median(change[change > 0]) < 0.005
+    assert unfolded.timings_s["unfold"] > 0

@@ -279,17 +279,39 @@ def test_given_results_export_as_the_cli_does(template, fitted, tmp_path):
 
 
 def test_direct_mode_through_the_job_matches_indirect(template, fitted, tmp_path):
-    """The default transfer is linear: transferring every frame gives the blended frames."""
-    frames = {}
-    for mode in ("indirect", "direct"):
-        out = tmp_path / mode
+    """The default transfer is linear: transferring every frame gives the blended frames, but for
+    the two per-shape corrections of the stored shapes (lid closure and unfolding)."""
+    from faceapp.io.meshes import load_mesh
+    from faceapp.pipeline.transfer import transfer_to_target
+
+    registration = fitted.registration.result
+    plain = transfer_to_target(fitted.target, registration.dense, template, face_size=registration.face_size,
+                               quality=False, unfold=False)
+
+    def frames(mode, transfer):
+        out = tmp_path / f"{mode}-{id(transfer)}"
         settings = JobSettings(out_dir=out, exports=("frames",), emotions="happiness", frames=4, mode=mode)
         run_job(settings, template=template, target=fitted.target, landmarks=fitted.landmarks,
-                registration=fitted.registration, transfer=fitted.transfer)
-        from faceapp.io.meshes import load_mesh
+                registration=fitted.registration, transfer=transfer)
+        return np.stack([load_mesh(out / "frames" / "happiness" / f"frame_{i:04d}.ply").mesh.vertices
+                         for i in range(1, 5)])
 
-        frames[mode] = np.stack([load_mesh(out / "frames" / "happiness" / f"frame_{i:04d}.ply").mesh.vertices
-                                 for i in range(1, 5)])
-    # the lid-closure correction of the blinks is the only difference (happiness has no blink)
-    scale = np.abs(frames["indirect"]).max()
-    assert np.abs(frames["direct"] - frames["indirect"]).max() <= 1e-4 * scale
+    direct, indirect = frames("direct", plain), frames("indirect", plain)
+    # without unfolding, the lid closure is the only difference (happiness has no blink)
+    scale = np.abs(indirect).max()
+    assert np.abs(direct - indirect).max() <= 1e-4 * scale
+    # the stored (unfolded) shapes differ from the plain transfers only in the shapes that folded,
+    # and there by less than half their own largest motion
+    folds = fitted.transfer.quality["folds_removed"]
+    folded = set(folds["template"]["per_shape"]) | set(folds["target"]["per_shape"])
+    assert folded
+    changed = 0
+    for name in fitted.transfer.names:
+        unfolded, transferred = fitted.transfer.delta(name), plain.delta(name)
+        change = np.linalg.norm(unfolded - transferred, axis=1).max()
+        if name not in folded:
+            assert change == 0, name
+        else:
+            assert change <= 0.5 * np.linalg.norm(transferred, axis=1).max(), name
+            changed += change > 0
+    assert changed > 0

@@ -41,10 +41,17 @@ def test_every_shape_and_au_reaches_the_target(template, ict_result):
         truth = ict_positions(name) - mesh.vertices
         rel = relative_errors(ict_result.delta(name)[None, :6706], truth[None, :6706])[0][0]
         assert rel < 0.06, (name, rel)
-    # an AU is its weighted shapes (the default method is linear in the deviation)
+    # an AU is its weighted shapes (the default method is linear in the deviation), but around
+    # the folds the unfolding opened in the AU or in its shapes (each is unfolded on its own)
     entry = template.au("AU12")
     combined = sum(w * ict_result.delta(s).astype(np.float64) for s, w in entry.shapes.items())
-    assert np.abs(ict_result.delta("AU12") - combined).max() <= 1e-4 * np.abs(combined).max()
+    differs = np.abs(ict_result.delta("AU12") - combined).max(axis=1) > 1e-4 * np.abs(combined).max()
+    folds = ict_result.quality["folds_removed"]
+    unfolded = set(folds["template"]["per_shape"]) | set(folds["target"]["per_shape"])
+    if unfolded & ({"AU12"} | set(entry.shapes)):
+        assert 0 < differs.mean() < 0.03                          # measured 1.5% of the head
+    else:
+        assert not differs.any()
     assert set(ict_result.timings_s) >= {"transfer", "mapping", "quality"}
 
 

@@ -30,8 +30,11 @@ def _batch(deviations, n: int) -> FloatArray:
     return d
 
 
-#: triangles smaller than this fraction of the median neutral triangle are slivers, not counted
-SLIVER_AREA = 0.01
+#: triangles smaller than this fraction of the median neutral triangle are slivers: they turn over
+#: at the slightest motion (a decimated scan has them by the thousand, and a mapping onto them
+#: from a coarser template turns some), too small for the fold to show; not counted (and left be
+#: by :func:`faceapp.core.folds.unfold_deviations`)
+SLIVER_AREA = 0.1
 #: the checks below work through the shapes in chunks of about this many (triangle or vertex)
 #: rows, so that a 3M-vertex scan with 120 shapes needs a few hundred MB, not tens of GB
 CHUNK_ROWS = 2_000_000

@@ -528,7 +528,7 @@ def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
     if cut is not None:
         job.report["transfer"]["cut_openings"] = cut
     job.report["quality"] = transfer.quality
-    for key in ("transfer", "mapping", "quality"):
+    for key in ("transfer", "unfold", "mapping", "quality"):
         if key in transfer.timings_s:
             job.timings[key] = float(transfer.timings_s[key])
     return "given" if given else "done"

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -100,7 +101,7 @@ class TargetTransfer:
     movement        : the :class:`faceapp.core.mapping.MovementMap` used
     conformed       : (n, 3) float the conformed template the deltas were transferred to
     quality         : the quality report (JSON-ready), or {} when not computed
-    timings_s       : {"transfer", "mapping", "quality"} seconds
+    timings_s       : {"transfer" (with "unfold"), "unfold", "mapping", "quality"} seconds
     transfer        : the prepared :class:`faceapp.core.transfer.Transfer` (direct animation
                       transfers every frame with it)
     expression      : {"scale": "face" | "absolute", "units", "factor", "face_scale"}
@@ -131,7 +132,7 @@ class TargetTransfer:
 
     def frame_transfer(self):
         """``source (n, 3) -> target (N, 3)``: one source frame transferred and mapped (direct
-        animation). The lid-closure correction of the blinks is not applied to it."""
+        animation). The lid-closure correction of the blinks and the unfolding are not applied to it."""
         if self.transfer is None:
             raise ValueError("this TargetTransfer holds no prepared transfer")
 
@@ -177,7 +178,7 @@ def opening_motion(template) -> dict:
 
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
-                       close_lids: bool = True, expression_scale: str = "face", units=None,
+                       close_lids: bool = True, unfold: bool = True, expression_scale: str = "face", units=None,
                        cancel=None, target_sides=None) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
 
@@ -187,6 +188,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     face_size   : the target's face size (landmark bounding-box diagonal)
     method      : a :data:`faceapp.core.transfer.METHODS` name (default: the benchmark's choice)
     close_lids  : make each blink close its eye on this face (:func:`lid_closure`)
+    unfold      : remove the triangles a shape turns over on this face beyond what the source
+                  shape itself turns (:func:`unfold_shapes`)
     expression_scale : "face" (default) or "absolute" with ``units`` (see the module docstring)
     units       : the target's length unit (:func:`unit_length`), needed by "absolute"
     cancel      : ``cancel() -> bool``, polled between the steps (raises faceapp.errors.Cancelled)
@@ -206,6 +209,11 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     template_deltas = transfer.apply(source)
     _check_cancelled(cancel)
     closure = lid_closure(template_deltas, names, conformed, template, face_size) if close_lids else {}
+    t_unfold = time.perf_counter()
+    folds = {}
+    if unfold:
+        _check_cancelled(cancel)
+        template_deltas, folds["template"] = unfold_shapes(template_deltas, names, conformed, template, source)
     t1 = time.perf_counter()
     _check_cancelled(cancel)
     check_transfer_memory(len(names), target.n_vertices)
@@ -214,12 +222,18 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
                                  target_sides=target_sides,
                                  opening_motion=opening_motion(template) if target_sides else None)
     target_deltas = movement.apply(template_deltas, dtype=np.float32)
+    t_target = time.perf_counter()
+    if unfold and not target.is_points:
+        _check_cancelled(cancel)
+        target_deltas, folds["target"] = unfold_target(target, target_deltas, movement, conformed, template_deltas,
+                                                       lvl.triangles, names)
     t2 = time.perf_counter()
     expression = {"scale": expression_scale, "units": None if units is None else units,
                   "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
-                            conformed, timings_s={"transfer": t1 - t0, "mapping": t2 - t1}, transfer=transfer,
-                            expression=expression)
+                            conformed, timings_s={"transfer": t1 - t0, "unfold": t1 - t_unfold + t2 - t_target,
+                                                  "mapping": t2 - t1},
+                            transfer=transfer, expression=expression)
     if quality:
         _check_cancelled(cancel)
         report = quality_report(target, conformed, template, result, face_size)
@@ -227,7 +241,79 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
         result.timings_s["quality"] = time.perf_counter() - t2
     if closure:
         result.quality["lid_closure"] = closure
+    if folds:
+        result.quality["folds_removed"] = folds
     return result
+
+
+#: folds within this many template triangle rings of a source shape's own fold are left be
+#: (:func:`faceapp.core.folds.area_ratio_lookup`'s ``near_folds``)
+NEAR_FOLDS = 2
+
+
+def unfold_shapes(template_deltas, names, conformed, template, source) -> tuple[np.ndarray, dict]:
+    """Remove the folds the transfer added: ((k, n, 3) deviations, the report's ``folds_removed.template``).
+
+    Where the fit crumples the template (mouth corners, lids of a bust), a transferred shape can
+    turn triangles over that the source shape keeps the right way up. Those are opened by the
+    smallest smooth local change of the deviation (:func:`faceapp.core.folds.unfold_deviations`);
+    what the source shape itself turns over (lips pressed into each other by mouthClose) stays.
+    template_deltas : (k, n, 3) float on the conformed template (n, 3); source : (k, n, 3) float
+    """
+    from faceapp.core.folds import area_ratio_lookup, unfold_deviations
+
+    lvl = template.level(LEVEL)
+    names = tuple(names)
+    shapes = tuple(lvl.shape_names)
+    standard = names in (shapes, shapes + tuple(entry.key for entry in template.aus))
+    reference = (_source_fold_reference(template, names) if standard
+                 else area_ratio_lookup(lvl.neutral, source, lvl.triangles, NEAR_FOLDS))
+    unfolded, info = unfold_deviations(conformed, template_deltas, lvl.triangles, reference)
+    return unfolded, _folds_report(info, names, "conformed template", "the source shape's own")
+
+
+@lru_cache(maxsize=4)
+def _source_fold_reference(template, names: tuple):
+    """The :func:`faceapp.core.folds.area_ratio_lookup` of the template's own source shapes and AUs
+    (``names``, as :func:`source_deviations` lists them): the same for every target, so computed
+    once per process."""
+    from faceapp.core.folds import area_ratio_lookup
+
+    lvl = template.level(LEVEL)
+    aus = len(names) > len(lvl.shape_names)
+    return area_ratio_lookup(lvl.neutral, source_deviations(template, LEVEL, aus)[2], lvl.triangles, NEAR_FOLDS)
+
+
+def unfold_target(target: Mesh, target_deltas, movement, conformed, template_deltas, template_triangles,
+                  names) -> tuple[np.ndarray, dict]:
+    """Remove the folds the mapping added on the target's own triangles: ((k, N, 3) float32
+    deviations, the report's ``folds_removed.target``).
+
+    A fold-free template shape can still turn a target triangle over where the target's surface
+    folds away from the template's (a nostril, a mouth-corner crease: its corners land on
+    template points far apart). A target triangle may turn over where the template shape turns
+    one over under it (:func:`faceapp.core.folds.landed_area_ratio_lookup`); still parts stay still.
+    """
+    from faceapp.core.folds import area_ratio_lookup, landed_area_ratio_lookup, unfold_deviations
+
+    reference = landed_area_ratio_lookup(area_ratio_lookup(conformed, template_deltas, template_triangles,
+                                                           NEAR_FOLDS), movement.triangles, target.triangles)
+    moving = movement.falloff > 0
+    unfolded, info = unfold_deviations(target.vertices, target_deltas, target.triangles, reference,
+                                       moving=moving, still=~moving)
+    return unfolded, _folds_report(info, names, "target", "the template shape's under it")
+
+
+def _folds_report(info, names, mesh: str, allowed: str) -> dict:
+    """One ``folds_removed`` entry of the report from :func:`faceapp.core.folds.unfold_deviations`'s info."""
+    before, after = info["before"], info["after"]
+    return {"shapes": int((before > 0).sum()), "triangles": int(before.sum()), "remaining": int(after.sum()),
+            "vertices_moved": int(info["moved"].sum()),
+            "per_shape": {n: int(c) for n, c in zip(names, before) if c},
+            "left_as_transferred": [n for n, kept in zip(names, info["kept"]) if kept],
+            "about": f"triangles of the {mesh} a shape turned over beyond {allowed}, opened by a local "
+                     "change of the shape (slivers not counted; remaining: not opened; left_as_transferred: "
+                     "shapes whose folds would take moving a vertex by more than half their largest motion)"}
 
 
 #: bytes per target vertex and shape of the whole job after registration: the float32 deviations
