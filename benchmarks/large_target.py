@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-STAGES = ("load", "index", "nonrigid_coarse", "nonrigid_dense", "metrics", "transfer", "mapping", "quality", "export")
+STAGES = ("load", "index", "nonrigid_coarse", "nonrigid_dense", "metrics", "transfer", "unfold", "mapping", "quality",
+          "export")
 
 
 def dense_copy(target: str, level: int, folder: Path) -> Path:

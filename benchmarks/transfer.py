@@ -252,7 +252,8 @@ def main(argv=None) -> int:
     case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
     rows, frames = [], {}
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
-          f"{'rel unf':>8s} {'folds tpl':>9s} {'folds tgt':>9s} {'blink':>6s} {'closed':>6s} {'ms/shape':>9s} {'map s':>7s} {'verts':>7s}",
+          f"{'rel unf':>8s} {'folds tpl':>9s} {'folds tgt':>9s} {'blink':>6s} {'closed':>6s} {'ms/shape':>9s} "
+          f"{'map s':>7s} {'verts':>7s}",
           flush=True)
     for case_name in case_names:
         case = gt.make_case(case_name, template)
@@ -316,7 +317,8 @@ def main(argv=None) -> int:
             folds = f"{sum(r['folds'] for r in sel)}>{sum(r['folds_after'] for r in sel)}"
             target_folds = f"{sum(r['target_folds'] for r in sel)}>{sum(r['target_folds_after'] for r in sel)}"
             print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
-                  f"{worst:9.4f} {mean['rel_unf']:8.4f} {folds:>11s} {target_folds:>11s} {mean['blink']:6.3f} {mean['blink_closed']:6.3f}")
+                  f"{worst:9.4f} {mean['rel_unf']:8.4f} {folds:>11s} {target_folds:>11s} {mean['blink']:6.3f} "
+                  f"{mean['blink_closed']:6.3f}")
     faces = sorted({gt.CASES[r["case"]][0] for r in rows})
     print()
     print("by identity (mean rel map over its cases; faces C and E are 10% smaller / 14% larger than the "

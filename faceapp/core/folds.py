@@ -115,15 +115,9 @@ def untangle(vertices, rest_vertices, triangles, *, normals=None, min_area_ratio
 
 def _rings_around(triangles, n_vertices: int, seeds, rings: int) -> np.ndarray:
     """(n,) bool: the vertices within ``rings`` edge rings of ``seeds`` (vertex indices)."""
-    adjacency = _vertex_adjacency(triangles, n_vertices)
     region = np.zeros(n_vertices, bool)
     region[seeds] = True
-    for _ in range(rings):
-        grown = region | (adjacency @ region.astype(np.float64) > 0)
-        if grown.sum() == region.sum():
-            break
-        region = grown
-    return region
+    return _grow_mask(_vertex_adjacency(triangles, n_vertices), region, rings)
 
 
 def _vertex_adjacency(triangles, n_vertices: int):
@@ -494,8 +488,9 @@ UNFOLD_ROWS = 2_000_000
 
 
 def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=None, still=None,
-                      min_area_ratio: float = 0.1, max_change: float = 0.5, rings: int = 2, rounds: int = 2,
-                      stay: float = 0.01, smooth: float = 1.0, barrier: float = 100.0, max_iterations: int = 20,
+                      overwrite: bool = False, min_area_ratio: float = 0.1, max_change: float = 0.5,
+                      rings: int = 2, rounds: int = 1, stay: float = 0.01, smooth: float = 1.0,
+                      barrier: float = 100.0, max_iterations: int = 12,
                       settle: float = 1e-3) -> tuple[FloatArray, dict]:
     """Remove the triangles that shapes turn over on a mesh, by the smallest smooth local change.
 
@@ -508,8 +503,9 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
     each other), one with a small ratio ``r`` has ``min(min_area_ratio, r / 2)`` as its floor.
     The unfolding corrects a shape, it does not make a new one: a shape that would need a vertex
     moved by more than ``max_change`` times its own largest displacement is left as it was (its
-    folds count as remaining). Slivers (:data:`faceapp.core.quality.SLIVER_AREA`) are left be. The shapes are solved together, in batches of
-    about :data:`UNFOLD_ROWS` rows (one sparse solve per Gauss-Newton step and batch).
+    folds count as remaining). Slivers (:data:`faceapp.core.quality.SLIVER_AREA`) are left be.
+    The shapes are solved together, in batches of about :data:`UNFOLD_ROWS` rows (one sparse
+    solve per Gauss-Newton step and batch).
 
     neutral    : (n, 3) float  the mesh the deviations move (e.g. a conformed template, a scan)
     deviations : (s, n, 3) float (float32 stays float32)
@@ -519,6 +515,8 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
     moving     : (n,) bool the vertices any deviation moves, optional (a triangle with none
                  cannot turn and is not looked at: a scan's head and shoulders)
     still      : (n,) bool vertices that must not move, optional (parts meant to stay still)
+    overwrite  : write into ``deviations`` (an array) instead of a copy: a 3M-vertex scan's 123
+                 shapes are 4.7 GB in float32
     returns    : ((s, n, 3) deviations, {"before": (s,) int, "after": (s,) int triangles turned
                  over that the reference does not turn, "moved": (s,) int vertices moved,
                  "kept": (s,) bool shapes left as they were for ``max_change``})
@@ -547,49 +545,45 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
     beyond = reference_ratios(turned_shape, turned_triangle) > 0          # not the reference's own fold
     turned_shape, turned_triangle = turned_shape[beyond], turned_triangle[beyond]
     before = np.bincount(turned_shape, minlength=len(d)).astype(np.int64)
-    out = d.copy()
+    out = d if overwrite else d.copy()
     info = {"before": before, "after": before.copy(), "moved": np.zeros(len(d), np.int64),
             "kept": np.zeros(len(d), bool)}
     shapes = np.flatnonzero(before)
     if len(shapes) == 0:
         return out, info
-    # work on the part of the mesh the growing free regions can reach (as :func:`untangle` does)
-    crop = _rings_around(f, len(v), np.unique(f[turned_triangle]), _reach(rings, rounds))
-    inside = np.flatnonzero(crop[f].all(axis=1))
     checked = np.zeros(len(f), bool)
     checked[looked] = True
-    inside_checked = checked[inside]
-    remap = np.full(len(v), -1, np.int64)
-    remap[crop] = np.arange(np.count_nonzero(crop))
-    crop_index = np.flatnonzero(crop)
-    sub_v, sub_f = v[crop], remap[f[inside]]
-    pinned = None if still is None else np.asarray(still, dtype=bool).reshape(len(v))[crop]
-    rest = np.cross(sub_v[sub_f[:, 1]] - sub_v[sub_f[:, 0]], sub_v[sub_f[:, 2]] - sub_v[sub_f[:, 0]])
-    rest_area = 0.5 * np.linalg.norm(rest, axis=1)
-    normals = rest / np.where(rest_area > 0, 2 * rest_area, 1.0)[:, None]
+    adjacency = _vertex_adjacency(f, len(v))
     scale = float(np.linalg.norm(np.ptp(v, axis=0))) or 1.0
-    batch = max(1, UNFOLD_ROWS // max(len(sub_v), 1))
-    adjacency = _vertex_adjacency(sub_f, len(sub_v))
-    position = np.full(len(f), -1, np.int64)
-    position[inside] = np.arange(len(inside))
-    row_of_shape = np.full(len(d), -1, np.int64)
-    for start in range(0, len(shapes), batch):
-        group = shapes[start:start + batch]
+    for group, crop in _batches(adjacency, f, shapes, turned_shape, turned_triangle, _reach(rings, rounds)):
+        # the part of the mesh this batch's free regions can reach (as :func:`untangle` does)
+        inside = np.flatnonzero(crop[f].all(axis=1))
+        remap = np.full(len(v), -1, np.int64)
+        crop_index = np.flatnonzero(crop)
+        remap[crop_index] = np.arange(len(crop_index))
+        sub_v, sub_f = v[crop_index], remap[f[inside]]
+        pinned = None if still is None else np.asarray(still, dtype=bool).reshape(len(v))[crop_index]
+        rest = np.cross(sub_v[sub_f[:, 1]] - sub_v[sub_f[:, 0]], sub_v[sub_f[:, 2]] - sub_v[sub_f[:, 0]])
+        rest_area = 0.5 * np.linalg.norm(rest, axis=1)
+        normals = rest / np.where(rest_area > 0, 2 * rest_area, 1.0)[:, None]
+        position = np.full(len(f), -1, np.int64)
+        position[inside] = np.arange(len(inside))
+        row_of_shape = np.full(len(d), -1, np.int64)
         row_of_shape[group] = np.arange(len(group))
         mine = row_of_shape[turned_shape] >= 0
         seeds = np.zeros((len(group), len(inside)), bool)
         seeds[row_of_shape[turned_shape[mine]], position[turned_triangle[mine]]] = True
-        row_of_shape[group] = -1
         # each shape's triangles its free region can reach: only there is the reference asked for
         reach = np.zeros((len(sub_v), len(group)))
         seed_row, seed_triangle = np.nonzero(seeds)
         reach[sub_f[seed_triangle].ravel(), np.repeat(seed_row, 3)] = 1.0
-        within = (_grow(adjacency, reach, _reach(rings, rounds)) > 0)[sub_f].any(axis=1).T     # (g, t)
+        sub_adjacency = _vertex_adjacency(sub_f, len(sub_v))
+        within = (_grow(sub_adjacency, reach, _reach(rings, rounds)) > 0)[sub_f].any(axis=1).T     # (g, t)
         pair_row, pair_triangle = np.nonzero(within)
         allowed = np.ones(within.shape, np.float32)
         allowed[pair_row, pair_triangle] = reference_ratios(group[pair_row], inside[pair_triangle])
         floor = np.minimum(max(min_area_ratio, 1e-6), 0.5 * allowed)
-        watched = (allowed > 0) & inside_checked & within
+        watched = (allowed > 0) & checked[inside] & within
         target_area = np.where(watched, floor * rest_area, -np.inf)
         poses = sub_v + d[group[:, None], crop_index[None, :]].astype(np.float64)
         largest = np.array([np.sqrt(np.einsum("ij,ij->i", d[k], d[k]).max()) for k in group], dtype=np.float64)
@@ -605,6 +599,34 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
         info["moved"][group] = np.where(kept, 0, np.count_nonzero(change > 1e-9 * scale, axis=1))
         info["kept"][group] = kept
     return out, info
+
+
+def _batches(adjacency, f, shapes, turned_shape, turned_triangle, reach: int):
+    """Yield (shapes (g,) int, crop (n,) bool): batches of the shapes to unfold, each with the
+    vertices within ``reach`` rings of its folds, split in halves until a batch's shapes times
+    its crop's vertices are at most :data:`UNFOLD_ROWS` (or it is one shape)."""
+    pending = [np.asarray(shapes, dtype=np.int64)]
+    while pending:
+        group = pending.pop(0)
+        seeds = np.zeros(adjacency.shape[0], bool)
+        seeds[f[turned_triangle[np.isin(turned_shape, group)]].ravel()] = True
+        crop = _grow_mask(adjacency, seeds, reach)
+        if len(group) > 1 and len(group) * np.count_nonzero(crop) > UNFOLD_ROWS:
+            half = len(group) // 2
+            pending[:0] = [group[:half], group[half:]]
+            continue
+        yield group, crop
+
+
+def _grow_mask(adjacency, region, rings: int) -> np.ndarray:
+    """(n,) bool: ``region`` (n,) bool grown by ``rings`` rings of ``adjacency``."""
+    region = np.asarray(region, dtype=bool).copy()
+    for _ in range(max(int(rings), 0)):
+        grown = region | (adjacency @ region.astype(np.float64) > 0)
+        if grown.sum() == region.sum():
+            break
+        region = grown
+    return region
 
 
 def _turned(v, d, f, looked) -> tuple[IntArray, IntArray]:

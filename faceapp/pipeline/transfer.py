@@ -101,7 +101,8 @@ class TargetTransfer:
     movement        : the :class:`faceapp.core.mapping.MovementMap` used
     conformed       : (n, 3) float the conformed template the deltas were transferred to
     quality         : the quality report (JSON-ready), or {} when not computed
-    timings_s       : {"transfer" (with "unfold"), "unfold", "mapping", "quality"} seconds
+    timings_s       : {"transfer", "unfold" (the template's and the target's), "mapping",
+                      "quality"} seconds
     transfer        : the prepared :class:`faceapp.core.transfer.Transfer` (direct animation
                       transfers every frame with it)
     expression      : {"scale": "face" | "absolute", "units", "factor", "face_scale"}
@@ -231,8 +232,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     expression = {"scale": expression_scale, "units": None if units is None else units,
                   "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
-                            conformed, timings_s={"transfer": t1 - t0, "unfold": t1 - t_unfold + t2 - t_target,
-                                                  "mapping": t2 - t1},
+                            conformed, timings_s={"transfer": t_unfold - t0, "unfold": t1 - t_unfold + t2 - t_target,
+                                                  "mapping": t_target - t1},
                             transfer=transfer, expression=expression)
     if quality:
         _check_cancelled(cancel)
@@ -293,6 +294,7 @@ def unfold_target(target: Mesh, target_deltas, movement, conformed, template_del
     folds away from the template's (a nostril, a mouth-corner crease: its corners land on
     template points far apart). A target triangle may turn over where the template shape turns
     one over under it (:func:`faceapp.core.folds.landed_area_ratio_lookup`); still parts stay still.
+    ``target_deltas`` (k, N, 3) is changed in place (a big scan's deltas are not copied).
     """
     from faceapp.core.folds import area_ratio_lookup, landed_area_ratio_lookup, unfold_deviations
 
@@ -300,7 +302,7 @@ def unfold_target(target: Mesh, target_deltas, movement, conformed, template_del
                                                            NEAR_FOLDS), movement.triangles, target.triangles)
     moving = movement.falloff > 0
     unfolded, info = unfold_deviations(target.vertices, target_deltas, target.triangles, reference,
-                                       moving=moving, still=~moving)
+                                       moving=moving, still=~moving, overwrite=True)
     return unfolded, _folds_report(info, names, "target", "the template shape's under it")
 
 
