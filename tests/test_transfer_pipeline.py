@@ -150,6 +150,12 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
                                 target_sides=opening.sides)
     after = fused_openings(cut, opened.movement, conformed, template, size)
     assert after["mouth"][1] < 0.5 and after["mouth"][0] < fused["mouth"][0] // 4
+    # with the lips apart, the unfolding opens the folds the shapes make on the scan (measured:
+    # 1 of 436 left; fused, 339 of 947 stayed: jawOpen and its kin stretch the lips' joining triangles)
+    fused_folds = result.quality["folds_removed"]["target"]
+    folds = opened.quality["folds_removed"]["target"]
+    assert folds["triangles"] > 100 and folds["remaining"] <= 0.02 * folds["triangles"]
+    assert fused_folds["remaining"] > 5 * max(folds["remaining"], 1)
     # jawOpen now opens the mouth: each cut vertex and its copy part, one with each lip
     copies = np.arange(mesh.n_vertices, cut.n_vertices)
     originals = _originals(mesh, cut)
