@@ -413,6 +413,11 @@ def test_colour_maps_switch_with_scalar_bar_units_and_range(fitted, shots):
 def test_au_sliders_preview_on_the_target(fitted, shots):
     win, _ = fitted
     win.select_step("expressions")
+    # the panel says what the unfolding did (the report's folds_removed)
+    folds = win.transfer.quality["folds_removed"]
+    found = sum(entry["triangles"] for entry in folds.values())
+    left = sum(entry["remaining"] for entry in folds.values())
+    assert f"Opened {found - left} of {found} folds" in win.expression_panel.status.text()
     neutral = win.target.mesh.vertices
     win.expression_panel.set_weight("AU12", 1.0)
     win.expression_panel.set_weight("AU26" if "AU26" in win.expression_panel.sliders else "AU27", 0.7)

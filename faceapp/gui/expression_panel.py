@@ -105,8 +105,10 @@ class ExpressionPanel(QWidget):
             self.status.setText(reason)
         else:
             n = len(self.project.expression_names)
+            transfer = self.window.transfer
+            folds = transfer.folds_summary() if transfer is not None else ""
             self.status.setText(f"{n} shapes and AUs on the target. Move a slider to preview any combination; "
-                                "select a row for its deviation map.")
+                                "select a row for its deviation map." + (f"\n{folds}" if folds else ""))
         self._updating = True
         try:
             for key, slider in self.sliders.items():

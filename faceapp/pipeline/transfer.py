@@ -131,6 +131,22 @@ class TargetTransfer:
                 "target_vertices": int(self.target_deltas.shape[1]),
                 "expression_scale": dict(self.expression)}
 
+    def folds_summary(self) -> str:
+        """One line on the folds the unfolding opened and left (``quality.folds_removed``), or ""."""
+        folds = self.quality.get("folds_removed", {})
+        if not folds:
+            return ""
+        found = sum(entry["triangles"] for entry in folds.values())
+        left = sum(entry["remaining"] for entry in folds.values())
+        shapes = {name for entry in folds.values() for name in entry["per_shape"]}
+        if found == 0:
+            return "No shape turns a triangle over beyond the source's own."
+        line = f"Opened {found - left} of {found} folds in {len(shapes)} shapes"
+        if left:
+            line += (f"; {left} left, where fused lips or lids are pulled apart "
+                     "(faceapp run --cut-openings cuts them)")
+        return line + "."
+
     def frame_transfer(self):
         """``source (n, 3) -> target (N, 3)``: one source frame transferred and mapped (direct
         animation). The lid-closure correction of the blinks and the unfolding are not applied to it."""
