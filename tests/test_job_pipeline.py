@@ -315,3 +315,25 @@ def test_direct_mode_through_the_job_matches_indirect(template, fitted, tmp_path
             assert change <= 0.5 * np.linalg.norm(transferred, axis=1).max(), name
             changed += change > 0
     assert changed > 0
+
+
+def test_faceapp_run_no_unfold_keeps_the_plain_transfer(canonical, fitted, tmp_path):
+    """--no-unfold: the report says so and has no folds_removed; the shapes are the plain
+    transfer's, which differ from the default's only in the shapes that folded."""
+    target, landmarks = canonical
+    out = tmp_path / "plain"
+    result = faceapp_cli("run", str(target), "--landmarks", str(landmarks), "--out", str(out), "--no-unfold")
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["unfold"] is False and "folds_removed" not in report["quality"]
+    assert "unfold" not in report["timings_s"]
+    default = json.loads((fitted.out_dir / "report.json").read_text())
+    assert default["settings"]["unfold"] is True and default["timings_s"]["unfold"] > 0
+    folded = set(default["quality"]["folds_removed"]["template"]["per_shape"]) | \
+        set(default["quality"]["folds_removed"]["target"]["per_shape"])
+    from faceapp.io.meshes import load_mesh
+
+    for name in ("jawOpen", "mouthSmile_L", "browInnerUp_L"):
+        plain = load_mesh(out / "shapes" / f"{name}.ply").mesh.vertices
+        unfolded = load_mesh(fitted.out_dir / "shapes" / f"{name}.ply").mesh.vertices
+        assert np.array_equal(plain, unfolded) == (name not in folded), name

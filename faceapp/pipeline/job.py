@@ -66,6 +66,8 @@ class JobSettings:
     landmarks        : a landmark file, ``"auto"`` (automatic proposal), or a LandmarkSet
     method           : transfer method (:data:`faceapp.core.transfer.METHODS`; None: the default)
     cut_openings     : cut fused lips and lids open first (scans)
+    unfold           : open the folds the transfer and the mapping add (docs/adr/0010); False keeps
+                       the plain transfer (linear in the source shapes)
     expression_scale : ``"face"`` (default: expressions scale with the face; the only correct
                        choice when the target's units are unknown) or ``"absolute"`` (the source's
                        physical expression size, converted to ``units``)
@@ -87,6 +89,7 @@ class JobSettings:
     landmarks: object = "auto"
     method: str | None = None
     cut_openings: bool = False
+    unfold: bool = True
     expression_scale: str = "face"
     units: object = None
     emotions: object = "all"
@@ -153,7 +156,7 @@ class JobSettings:
 
         landmarks = "given" if isinstance(self.landmarks, LandmarkSet) else str(self.landmarks)
         return {"target": None if self.target is None else str(self.target), "landmarks": landmarks,
-                "method": self.method, "cut_openings": self.cut_openings,
+                "method": self.method, "cut_openings": self.cut_openings, "unfold": self.unfold,
                 "expression_scale": self.expression_scale, "units": self.units,
                 "emotions": self.emotions if self.emotions == "all" else list(self.emotions),
                 "emotions_file": None if self.emotions_file is None else str(self.emotions_file),
@@ -517,7 +520,8 @@ def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
             job.check()
         job.progress(0.2, f"transferring every shape and AU ({settings.method})")
         transfer = transfer_to_target(target, result.dense, template, face_size=result.face_size,
-                                      method=settings.method, expression_scale=settings.expression_scale,
+                                      method=settings.method, unfold=settings.unfold,
+                                      expression_scale=settings.expression_scale,
                                       units=settings.units, cancel=job.cancel, target_sides=sides)
     if transfer.target_deltas.shape[1] != target.n_vertices:
         raise JobSettingsError(f"the given transfer is for {transfer.target_deltas.shape[1]} target vertices, "

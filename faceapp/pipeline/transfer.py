@@ -248,8 +248,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     expression = {"scale": expression_scale, "units": None if units is None else units,
                   "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
-                            conformed, timings_s={"transfer": t_unfold - t0, "unfold": t1 - t_unfold + t2 - t_target,
-                                                  "mapping": t_target - t1},
+                            conformed, timings_s={"transfer": t_unfold - t0, "mapping": t_target - t1,
+                                                  **({"unfold": t1 - t_unfold + t2 - t_target} if unfold else {})},
                             transfer=transfer, expression=expression)
     if quality:
         _check_cancelled(cancel)
@@ -476,7 +476,9 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
         "on_face_total": int(on_face.sum()),
         "per_shape": {n: int(c) for n, c in zip(names, flipped) if c},
         "on_face_per_shape": {n: int(c) for n, c in zip(names, on_face) if c},
-        "about": "triangles a shape turns over (slivers not counted); on_face: all corners on the face region"}
+        "about": "triangles a shape turns over, the source shape's own folds and those next to them "
+                 "included (folds_removed says which the unfolding opened and left; slivers not "
+                 "counted); on_face: all corners on the face region"}
     outside = quality.largest_displacement_outside(deltas, result.movement.on_face, face_size, moving)
     worst = int(np.argmax(outside))
     report["displacement_outside_face"] = {"max": float(outside[worst]), "shape": names[worst],

@@ -77,6 +77,9 @@ def configure(parser) -> None:
                         help=f"expression transfer method (default {DEFAULT_METHOD})")
     parser.add_argument("--cut-openings", action="store_true",
                         help="cut fused lips/lids open along the template's lip and lid lines first")
+    parser.add_argument("--no-unfold", action="store_true",
+                        help="keep the shapes as transferred: do not open the triangles they turn over beyond "
+                             "the source shapes' own")
     parser.add_argument("--expression-scale", choices=EXPRESSION_SCALES, default="face",
                         help="face (default): expressions scale with the face's size, the only right choice "
                              "when the units are unknown; absolute: the source's physical size (needs --units)")
@@ -101,9 +104,10 @@ def run(args) -> int:
     from faceapp.pipeline.job import JobSettings, run_job
 
     settings = JobSettings(target=args.target, out_dir=args.out, landmarks=args.landmarks, method=args.method,
-                           cut_openings=args.cut_openings, expression_scale=args.expression_scale,
-                           units=args.units, emotions=args.emotions, emotions_file=args.emotions_file,
-                           exports=tuple(args.export), fps=args.fps, frames=args.frames, mode=args.mode)
+                           cut_openings=args.cut_openings, unfold=not args.no_unfold,
+                           expression_scale=args.expression_scale, units=args.units, emotions=args.emotions,
+                           emotions_file=args.emotions_file, exports=tuple(args.export), fps=args.fps,
+                           frames=args.frames, mode=args.mode)
     last = {"stage": None}
 
     def progress(event):
