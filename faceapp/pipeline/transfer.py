@@ -141,10 +141,12 @@ class TargetTransfer:
         shapes = {name for entry in folds.values() for name in entry["per_shape"]}
         if found == 0:
             return "No shape turns a triangle over beyond the source's own."
+        kept = sorted({name for entry in folds.values() for name in entry.get("left_as_transferred", ())})
         line = f"Opened {found - left} of {found} folds in {len(shapes)} shapes"
         if left:
-            line += (f"; {left} left, where fused lips or lids are pulled apart "
-                     "(faceapp run --cut-openings cuts them)")
+            line += f"; {left} left"
+        if kept:
+            line += f" ({', '.join(kept)} kept as transferred: opening them would change too much)"
         return line + "."
 
     def frame_transfer(self):
