@@ -331,6 +331,13 @@ def test_faceapp_run_no_unfold_keeps_the_plain_transfer(canonical, fitted, tmp_p
     assert default["settings"]["unfold"] is True and default["timings_s"]["unfold"] > 0
     folded = set(default["quality"]["folds_removed"]["template"]["per_shape"]) | \
         set(default["quality"]["folds_removed"]["target"]["per_shape"])
+    # the command's summary line says what the unfolding did
+    from faceapp.cli.commands.run import summary_lines
+
+    found = sum(entry["triangles"] for entry in default["quality"]["folds_removed"].values())
+    left = sum(entry["remaining"] for entry in default["quality"]["folds_removed"].values())
+    assert f"opened {found - left} of {found} folds" in summary_lines(default, "out")
+    assert "folds" not in result.stdout and "flipped triangles" in result.stdout
     from faceapp.io.meshes import load_mesh
 
     for name in ("jawOpen", "mouthSmile_L", "browInnerUp_L"):

@@ -138,9 +138,14 @@ def summary_lines(report: dict, out: str) -> str:
     quality = report.get("quality", {})
     timings = report.get("timings_s", {})
     flips = quality.get("flipped_triangles", {})
+    folds = quality.get("folds_removed", {})
+    found = sum(entry.get("triangles", 0) for entry in folds.values())
+    left = sum(entry.get("remaining", 0) for entry in folds.values())
+    unfolded = f"opened {found - left} of {found} folds the transfer added, " if folds else ""
     lines = [f"{out}: registration {reg.get('status')} (fit p95 {100 * reg.get('fit_error', {}).get('p95', 0):.2f}% "
              f"of face size); {transfer.get('shape_count')} shapes and AUs by {transfer.get('method')} "
-             f"(transfer {timings.get('transfer', 0):.2f} s, mapping {timings.get('mapping', 0):.2f} s); "
+             f"(transfer {timings.get('transfer', 0):.2f} s, unfold {timings.get('unfold', 0):.2f} s, "
+             f"mapping {timings.get('mapping', 0):.2f} s); {unfolded}"
              f"{flips.get('total', 0)} flipped triangles in {flips.get('shapes_with_flips', 0)} shapes; "
              f"exported {', '.join(report.get('settings', {}).get('exports', []))} "
              f"in {timings.get('total', 0):.1f} s"]
