@@ -300,6 +300,21 @@ def test_direct_mode_through_the_job_matches_indirect(template, fitted, tmp_path
     # without unfolding, the lid closure is the only difference (happiness has no blink)
     scale = np.abs(indirect).max()
     assert np.abs(direct - indirect).max() <= 1e-4 * scale
+    # with it, direct mode unfolds every frame as the stored shapes were: a frame that is one
+    # source shape that folded gives that shape's stored (unfolded) deltas
+    from faceapp.pipeline.transfer import LEVEL, source_deviations
+
+    names, _, source = source_deviations(template, LEVEL)
+    folds = fitted.transfer.quality["folds_removed"]
+    folded = [n for n in names[:55] if n in folds["target"]["per_shape"] and not n.startswith("eyeBlink")]
+    assert folded
+    unfolding = fitted.transfer.frame_transfer(template, fitted.target)
+    for name in folded[:3]:
+        frame = unfolding(source[names.index(name)])
+        stored = fitted.transfer.delta(name)
+        plain_frame = plain.frame_transfer()(source[names.index(name)])
+        assert np.abs(frame - stored).max() <= 1e-4 * scale, name
+        assert np.abs(frame - plain_frame).max() > 1e-4 * scale, name
     # the stored (unfolded) shapes differ from the plain transfers only in the shapes that folded,
     # and there by less than half their own largest motion
     folds = fitted.transfer.quality["folds_removed"]

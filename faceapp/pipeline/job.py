@@ -584,7 +584,7 @@ def _export_animation(job: _Job, state: dict, clips: dict, done_share: float):
     if settings.mode == "direct":
         _, _, source = source_deviations(state["template"], LEVEL)
         source_deltas = np.asarray(source, dtype=np.float32)
-        frame_transfer = transfer.frame_transfer()
+        frame_transfer = transfer.frame_transfer(state["template"], state["animated"])
 
     def progress(fraction, message):
         job.progress(done_share + (1.0 - done_share) * fraction, message)

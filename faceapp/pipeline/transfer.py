@@ -149,14 +149,28 @@ class TargetTransfer:
             line += f" ({', '.join(kept)} kept as transferred: opening them would change too much)"
         return line + "."
 
-    def frame_transfer(self):
+    def frame_transfer(self, template=None, target: Mesh | None = None):
         """``source (n, 3) -> target (N, 3)``: one source frame transferred and mapped (direct
-        animation). The lid-closure correction of the blinks and the unfolding are not applied to it."""
+        animation). The lid-closure correction of the blinks is not applied to it. Given the
+        template (and the target mesh), a frame is unfolded as the stored shapes were, when they
+        were (:func:`unfold_shapes`, :func:`unfold_target`): each frame then turns over no more
+        than the source frame does."""
         if self.transfer is None:
             raise ValueError("this TargetTransfer holds no prepared transfer")
+        unfold = template is not None and "folds_removed" in self.quality
+        names = ("frame",)
 
         def transfer_frame(source_frame):
-            return self.movement.apply(self.transfer.apply(source_frame))
+            deltas = self.transfer.apply(source_frame)
+            if not unfold:
+                return self.movement.apply(deltas)
+            source = np.asarray(source_frame, dtype=np.float64)[None]
+            deltas, _ = unfold_shapes(deltas[None], names, self.conformed, template, source)
+            mapped = self.movement.apply(deltas, dtype=np.float32)
+            if target is not None and not target.is_points:
+                mapped, _ = unfold_target(target, mapped, self.movement, self.conformed, deltas,
+                                          template.level(LEVEL).triangles, names)
+            return mapped[0]
 
         return transfer_frame
 
