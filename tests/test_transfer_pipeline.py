@@ -55,6 +55,15 @@ def test_every_shape_and_au_reaches_the_target(template, ict_result):
     assert set(ict_result.timings_s) >= {"transfer", "mapping", "quality"}
 
 
+def test_unfolding_keeps_still_parts_still(ict_result):
+    """The ICT head's separate parts (eyeballs, teeth...) and the back of the head stay exactly
+    still in every shape, after the unfolding as before it (it pins what the map keeps still)."""
+    still = ict_result.movement.falloff == 0
+    assert still.sum() > 1000
+    assert ict_result.quality["folds_removed"]["target"]["triangles"] > 0
+    assert not ict_result.target_deltas[:, still].any()
+
+
 def test_quality_report_on_the_ict_head(template, ict_result):
     q = ict_result.quality
     json.dumps(q)                                                    # JSON-ready
