@@ -17,6 +17,12 @@ smallest area ratio accepted, ``n_v`` the target's normal under vertex v (option
 and ``L`` the uniform graph Laplacian (the correction spreads smoothly). Lengths are divided by
 the mean edge length, so nothing depends on units. The free region is the flipped triangles'
 vertices and ``rings`` rings around them; when folds remain it grows and the solve repeats.
+
+:func:`unfold_deviations` applies the same energy to expression shapes (deviations from a
+neutral, no plane term): every shape's folds beyond a reference's (:func:`area_ratio_lookup`
+of the source shapes, or :func:`landed_area_ratio_lookup` for a mesh mapped from a template)
+are opened together, many shapes in one sparse solve per Gauss-Newton step
+(docs/adr/0010-unfolding-shapes.md).
 """
 
 from __future__ import annotations
