@@ -307,6 +307,25 @@ def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_d
         close_window(win)
 
 
+@pytest.mark.slow
+def test_expressions_panel_says_a_scans_mouth_is_closed(qtbot, tmp_path, shared_data):
+    """demosthenes' lips are one surface: after the fit, the Expressions panel says so and how to
+    cut them open (walt-head's open mouth gets no such line: test_au_sliders_preview_on_the_target)."""
+    win = new_window(qtbot, tmp_path)
+    try:
+        assert win.open_file(next((shared_data / "targets" / "demosthenes").glob("*.obj")))
+        assert win.load_landmarks(LANDMARKS / "demosthenes.json")
+        win.select_step("fit")
+        assert win.fit_panel.run()
+        wait_until(lambda: win.project.expression_deltas is not None, timeout=300)
+        win.select_step("expressions")
+        assert "mouth" in win.transfer.fused_opening_names
+        text = win.expression_panel.status.text()
+        assert "The target's mouth is closed (one surface)" in text and "--cut-openings" in text
+    finally:
+        close_window(win)
+
+
 # ---------------------------------------------------------------------------------- fit and after
 @pytest.fixture(scope="module")
 def fitted(qapp, tmp_path_factory, shared_data):
@@ -418,6 +437,7 @@ def test_au_sliders_preview_on_the_target(fitted, shots):
     found = sum(entry["triangles"] for entry in folds.values())
     left = sum(entry["remaining"] for entry in folds.values())
     assert f"Opened {found - left} of {found} folds" in win.expression_panel.status.text()
+    assert not win.transfer.fused_opening_names and "closed" not in win.expression_panel.status.text()
     neutral = win.target.mesh.vertices
     win.expression_panel.set_weight("AU12", 1.0)
     win.expression_panel.set_weight("AU26" if "AU26" in win.expression_panel.sliders else "AU27", 0.7)

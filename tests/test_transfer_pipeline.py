@@ -147,6 +147,7 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
     result = transfer_to_target(mesh, conformed, template, face_size=size, aus=False, quality=False)
     fused = fused_openings(mesh, result.movement, conformed, template, size)
     assert fused["mouth"][0] >= 10 and fused["mouth"][1] >= 0.8
+    assert result.fused == fused and "mouth" in result.fused_opening_names     # without the quality report too
     opening = cut_target_openings(mesh, conformed, template, face_size=size, openings=("mouth",))
     cut, info = opening.mesh, opening.info
     assert (cut.n_vertices, info) == (cut_openings(mesh, conformed, template, face_size=size, openings=("mouth",))[0]
@@ -159,6 +160,7 @@ def test_fused_mouth_of_a_scan_is_found_and_cut_open(template, male_head):
                                 target_sides=opening.sides)
     after = fused_openings(cut, opened.movement, conformed, template, size)
     assert after["mouth"][1] < 0.5 and after["mouth"][0] < fused["mouth"][0] // 4
+    assert "mouth" not in opened.fused_opening_names
     # with the lips apart, the unfolding opens the folds the shapes make on the scan (measured:
     # 1 of 436 left; fused, 339 of 947 stayed: jawOpen and its kin stretch the lips' joining triangles)
     fused_folds = result.quality["folds_removed"]["target"]

@@ -26,6 +26,20 @@ def transfer_job(mesh, conformed, template, face_size: float):
     return transfer_to_target(mesh, conformed, template, face_size=face_size, quality=False)
 
 
+def fused_note(openings) -> str:
+    """One line about the target's fused openings ("mouth", "eye_L", ...), or ""."""
+    if not openings:
+        return ""
+    names = " and ".join(OPENING_WORDS.get(name, name) for name in openings)
+    one = len(openings) == 1
+    it = "it" if one else "them"
+    return (f"The target's {names} {'is' if one else 'are'} closed (one surface), so the shapes that open "
+            f"{it} only stretch {it}; faceapp run --cut-openings cuts {it} open.")
+
+
+OPENING_WORDS = {"mouth": "mouth", "eye_L": "left eye", "eye_R": "right eye"}
+
+
 class ExpressionPanel(QWidget):
     """AU table with preview sliders (see the module docstring)."""
 
@@ -106,9 +120,10 @@ class ExpressionPanel(QWidget):
         else:
             n = len(self.project.expression_names)
             transfer = self.window.transfer
-            folds = transfer.folds_summary() if transfer is not None else ""
-            self.status.setText(f"{n} shapes and AUs on the target. Move a slider to preview any combination; "
-                                "select a row for its deviation map." + (f"\n{folds}" if folds else ""))
+            notes = [] if transfer is None else [transfer.folds_summary(), fused_note(transfer.fused_opening_names)]
+            self.status.setText("\n".join([f"{n} shapes and AUs on the target. Move a slider to preview any "
+                                           "combination; select a row for its deviation map."]
+                                          + [note for note in notes if note]))
         self._updating = True
         try:
             for key, slider in self.sliders.items():

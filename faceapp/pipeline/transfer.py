@@ -106,6 +106,8 @@ class TargetTransfer:
     transfer        : the prepared :class:`faceapp.core.transfer.Transfer` (direct animation
                       transfers every frame with it)
     expression      : {"scale": "face" | "absolute", "units", "factor", "face_scale"}
+    fused           : {opening: (edges, coverage)} of :func:`fused_openings` (a fused mouth or lid
+                      is one surface: opening shapes only stretch it); {} for a point cloud
     """
 
     method: str
@@ -119,6 +121,12 @@ class TargetTransfer:
     timings_s: dict = field(default_factory=dict)
     transfer: object = None
     expression: dict = field(default_factory=dict)
+    fused: dict = field(default_factory=dict)
+
+    @property
+    def fused_opening_names(self) -> tuple[str, ...]:
+        """The openings (mouth, eye_L, eye_R) whose two sides are one surface on the target."""
+        return tuple(name for name, (_, coverage) in self.fused.items() if coverage >= FUSED_COVERAGE)
 
     def delta(self, name: str) -> np.ndarray:
         """(N, 3) float32: the target deviation of one shape or AU."""
@@ -255,6 +263,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
                                  target_sides=target_sides,
                                  opening_motion=opening_motion(template) if target_sides else None)
     target_deltas = movement.apply(template_deltas, dtype=np.float32)
+    fused = fused_openings(target, movement, conformed, template, face_size)
     t_target = time.perf_counter()
     if unfold and not target.is_points:
         _check_cancelled(cancel)
@@ -266,7 +275,7 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
                             conformed, timings_s={"transfer": t_unfold - t0, "mapping": t_target - t1,
                                                   **({"unfold": t1 - t_unfold + t2 - t_target} if unfold else {})},
-                            transfer=transfer, expression=expression)
+                            transfer=transfer, expression=expression, fused=fused)
     if quality:
         _check_cancelled(cancel)
         report = quality_report(target, conformed, template, result, face_size)
@@ -540,8 +549,7 @@ def quality_report(target: Mesh, conformed, template, result: TargetTransfer, fa
                                            upper, lower, corners, reference=conformed) / face_size
                 entry["jawOpen+mouthClose"] = {"gap": shut, "remaining": shut / opened if opened > 0 else None}
         openings[opening] = entry
-    fused = fused_openings(target, result.movement, conformed, template, face_size)
-    for opening, (count, coverage) in fused.items():
+    for opening, (count, coverage) in result.fused.items():
         openings[opening]["fused_edges"] = count
         openings[opening]["fused_coverage"] = coverage
         openings[opening]["fused"] = bool(coverage >= FUSED_COVERAGE)
