@@ -139,6 +139,29 @@ def test_a_fold_the_source_shape_has_itself_is_kept():
         unfold_deviations(rest, folding, tri)
 
 
+def test_a_fold_that_needs_too_large_a_change_is_left_and_the_others_opened():
+    """Two folds in one shape: the deep one would need a vertex moved by more than max_change of
+    the shape's largest displacement, so its region is put back; the mild one is opened."""
+    from faceapp.core.folds import area_ratios, unfold_deviations
+
+    rest, tri = _grid()
+    deep, mild = 3 * 15 + 3, 11 * 15 + 11
+    d = np.zeros_like(rest)
+    d[deep] = [2.5 / 14, 0.3 / 14, 0.0]
+    d[mild] = [1.2 / 14, 0.3 / 14, 0.0]
+    near_deep = np.linalg.norm(rest - rest[deep], axis=1) < 6 / 14
+    turned = area_ratios(rest, d[None], tri)[0] <= 0
+    deep_folds = int((turned & near_deep[tri].all(axis=1)).sum())
+    assert deep_folds > 0 and turned.sum() > deep_folds
+    opened, info = unfold_deviations(rest, d[None], tri)                # default max_change 0.5: both
+    assert info["after"][0] == 0 and not info["kept"][0]
+    fixed, info = unfold_deviations(rest, d[None], tri, max_change=0.3)
+    change = np.linalg.norm(fixed[0] - d, axis=1)
+    assert info["kept"][0] and info["after"][0] == deep_folds
+    assert change[near_deep].max() < 1e-12 and change[~near_deep].max() > 1e-3
+    assert not ((area_ratios(rest, fixed, tri)[0] <= 0) & ~near_deep[tri].all(axis=1)).any()
+
+
 @pytest.mark.slow
 def test_expressions_on_a_sculpted_head_add_no_folds(target_file):
     """walt-head: the transfer and the mapping turned over some eighty triangles beyond the source

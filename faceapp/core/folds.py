@@ -507,11 +507,11 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
     the shapes may follow (the source shapes they were transferred from): a triangle whose
     reference ratio is 0 or below may turn over (the source's own fold, e.g. lips pressed into
     each other), one with a small ratio ``r`` has ``min(min_area_ratio, r / 2)`` as its floor.
-    The unfolding corrects a shape, it does not make a new one: a shape that would need a vertex
-    moved by more than ``max_change`` times its own largest displacement is left as it was (its
-    folds count as remaining). Slivers (:data:`faceapp.core.quality.SLIVER_AREA`) are left be.
-    The shapes are solved together, in batches of about :data:`UNFOLD_ROWS` rows (one sparse
-    solve per Gauss-Newton step and batch).
+    The unfolding corrects a shape, it does not make a new one: where it would move a vertex by
+    more than ``max_change`` times the shape's own largest displacement, that connected region
+    of the change is put back as it was (its folds count as remaining). Slivers
+    (:data:`faceapp.core.quality.SLIVER_AREA`) are left be. The shapes are solved together, in
+    batches of about :data:`UNFOLD_ROWS` rows (one sparse solve per Gauss-Newton step and batch).
 
     neutral    : (n, 3) float  the mesh the deviations move (e.g. a conformed template, a scan)
     deviations : (s, n, 3) float (float32 stays float32)
@@ -525,7 +525,7 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
                  shapes are 4.7 GB in float32
     returns    : ((s, n, 3) deviations, {"before": (s,) int, "after": (s,) int triangles turned
                  over that the reference does not turn, "moved": (s,) int vertices moved,
-                 "kept": (s,) bool shapes left as they were for ``max_change``})
+                 "kept": (s,) bool shapes with a region put back for ``max_change``})
     """
     v = as_finite_points(neutral, "neutral")
     f = as_triangles(triangles, len(v), "triangles")
@@ -596,15 +596,33 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
         fixed, _, after = _untangle_batch(poses, sub_f, normals, target_area, None, rings, rounds, stay, 0.0,
                                           smooth, barrier, max_iterations, settle, pinned, seeds,
                                           max_move=max_change * largest)
-        change = np.linalg.norm(fixed - poses, axis=2)                     # (g, m)
-        kept = change.max(axis=1) > max_change * largest
+        kept = _revert_far_regions(fixed, poses, sub_adjacency, max_change * largest, 1e-9 * scale)
+        if kept.any():                                     # the folds of the regions put back are left
+            ratios = area_ratios(sub_v, fixed[kept] - sub_v, sub_f)
+            after[kept] = ((ratios <= 0) & watched[kept]).sum(axis=1)
         for row, shape in enumerate(group):
-            if not kept[row]:
-                out[shape, crop_index] = (fixed[row] - sub_v).astype(out.dtype)
-        info["after"][group] = np.where(kept, info["before"][group], after)
-        info["moved"][group] = np.where(kept, 0, np.count_nonzero(change > 1e-9 * scale, axis=1))
+            out[shape, crop_index] = (fixed[row] - sub_v).astype(out.dtype)
+        info["after"][group] = after
+        info["moved"][group] = np.count_nonzero(np.linalg.norm(fixed - poses, axis=2) > 1e-9 * scale, axis=1)
         info["kept"][group] = kept
     return out, info
+
+
+def _revert_far_regions(fixed, poses, adjacency, limit, tiny) -> np.ndarray:
+    """Put back, in ``fixed`` (g, m, 3), every connected region of moved vertices in which a vertex
+    moved farther than ``limit`` (g,) from ``poses`` (g, m, 3): the unfolding corrects a shape,
+    it does not make a new one. Returns (g,) bool: the poses with a region put back."""
+    from scipy.sparse.csgraph import connected_components
+
+    change = np.linalg.norm(fixed - poses, axis=2)
+    kept = (change > limit[:, None]).any(axis=1)
+    for row in np.flatnonzero(kept):
+        moved = np.flatnonzero(change[row] > tiny)
+        _, label = connected_components(adjacency[moved][:, moved], directed=False)
+        far = np.unique(label[change[row, moved] > limit[row]])
+        back = moved[np.isin(label, far)]
+        fixed[row, back] = poses[row, back]
+    return kept
 
 
 def _batches(adjacency, f, shapes, turned_shape, turned_triangle, reach: int):

@@ -149,12 +149,12 @@ class TargetTransfer:
         shapes = {name for entry in folds.values() for name in entry["per_shape"]}
         if found == 0:
             return "No shape turns a triangle over beyond the source's own."
-        kept = sorted({name for entry in folds.values() for name in entry.get("left_as_transferred", ())})
+        kept = sorted({name for entry in folds.values() for name in entry.get("partly_left_as_transferred", ())})
         line = f"Opened {found - left} of {found} folds in {len(shapes)} shapes"
         if left:
             line += f"; {left} left"
         if kept:
-            line += f" ({', '.join(kept)} kept as transferred: opening them would change too much)"
+            line += f" (in {', '.join(kept)}, opening them would change the shape too much)"
         return line + "."
 
     def frame_transfer(self, template=None, target: Mesh | None = None):
@@ -353,10 +353,11 @@ def _folds_report(info, names, mesh: str, allowed: str) -> dict:
     return {"shapes": int((before > 0).sum()), "triangles": int(before.sum()), "remaining": int(after.sum()),
             "vertices_moved": int(info["moved"].sum()),
             "per_shape": {n: int(c) for n, c in zip(names, before) if c},
-            "left_as_transferred": [n for n, kept in zip(names, info["kept"]) if kept],
+            "partly_left_as_transferred": [n for n, kept in zip(names, info["kept"]) if kept],
             "about": f"triangles of the {mesh} a shape turned over beyond {allowed}, opened by a local "
-                     "change of the shape (slivers not counted; remaining: not opened; left_as_transferred: "
-                     "shapes whose folds would take moving a vertex by more than half their largest motion)"}
+                     "change of the shape (slivers not counted; remaining: not opened; partly_left_as_transferred: "
+                     "shapes with a region whose unfolding would have moved a vertex by more than half the "
+                     "shape's largest motion, left as transferred)"}
 
 
 #: bytes per target vertex and shape of the whole job after registration: the float32 deviations
