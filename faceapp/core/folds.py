@@ -152,8 +152,8 @@ def _untangle_patch(x, f, ref_normals, target_area, normals, rings, rounds, stay
 
 
 def _untangle_batch(x, f, ref_normals, target_area, normals, rings, rounds, stay, plane, smooth, barrier,
-                    max_iterations, settle=None, pinned=None, seeds=None,
-                    max_move=None) -> tuple[FloatArray, IntArray, IntArray]:
+                    max_iterations, settle=None, pinned=None, seeds=None, max_move=None,
+                    adjacency=None) -> tuple[FloatArray, IntArray, IntArray]:
     """Untangle ``k`` poses of one mesh at once, each in its own free region (one sparse solve per step).
 
     x           : (k, m, 3) float  the poses
@@ -170,6 +170,7 @@ def _untangle_batch(x, f, ref_normals, target_area, normals, rings, rounds, stay
     seeds       : (k, t) bool the triangles to open per pose (default: those turned over or below
                   their target area, measured here)
     max_move    : (k,) float, optional: a pose that has moved a vertex farther gets no more rounds
+    adjacency   : (m, m) sparse :func:`_vertex_adjacency` of ``f``, when the caller has it
     returns     : ((k, m, 3) untangled poses, (k,) solves run per pose, (k,) checked triangles
                   still turned over per pose)
     """
@@ -179,7 +180,7 @@ def _untangle_batch(x, f, ref_normals, target_area, normals, rings, rounds, stay
     k, m = x.shape[:2]
     g, pairs = edge_operator(f, m)
     h = float(np.linalg.norm(x[0, pairs[:, 0]] - x[0, pairs[:, 1]], axis=1).mean())   # the first pose's
-    adjacency = _vertex_adjacency(f, m)
+    adjacency = _vertex_adjacency(f, m) if adjacency is None else adjacency
     laplacian = uniform_laplacian(f, m).tocoo()
     original = x.copy()
     # the areas of every pose are measured once; after that only the triangles a solve could
@@ -595,7 +596,7 @@ def unfold_deviations(neutral, deviations, triangles, reference=None, *, moving=
         largest = np.array([np.sqrt(np.einsum("ij,ij->i", d[k], d[k]).max()) for k in group], dtype=np.float64)
         fixed, _, after = _untangle_batch(poses, sub_f, normals, target_area, None, rings, rounds, stay, 0.0,
                                           smooth, barrier, max_iterations, settle, pinned, seeds,
-                                          max_move=max_change * largest)
+                                          max_move=max_change * largest, adjacency=sub_adjacency)
         kept = _revert_far_regions(fixed, poses, sub_adjacency, max_change * largest, 1e-9 * scale)
         if kept.any():                                     # the folds of the regions put back are left
             ratios = area_ratios(sub_v, fixed[kept] - sub_v, sub_f)

@@ -144,8 +144,7 @@ class TargetTransfer:
         folds = self.quality.get("folds_removed", {})
         if not folds:
             return ""
-        found = sum(entry["triangles"] for entry in folds.values())
-        left = sum(entry["remaining"] for entry in folds.values())
+        found, left = folds_totals(self.quality)
         shapes = {name for entry in folds.values() for name in entry["per_shape"]}
         if found == 0:
             return "No shape turns a triangle over beyond the source's own."
@@ -181,6 +180,14 @@ class TargetTransfer:
             return mapped[0]
 
         return transfer_frame
+
+
+def folds_totals(quality: dict) -> tuple[int, int]:
+    """(found, left): the folds the unfolding found and left, template and target together, from
+    a quality report's ``folds_removed`` ((0, 0) without one)."""
+    folds = quality.get("folds_removed", {})
+    return (sum(entry.get("triangles", 0) for entry in folds.values()),
+            sum(entry.get("remaining", 0) for entry in folds.values()))
 
 
 def source_deviations(template, level: str = LEVEL, aus: bool = True) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:

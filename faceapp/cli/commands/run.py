@@ -138,10 +138,10 @@ def summary_lines(report: dict, out: str) -> str:
     quality = report.get("quality", {})
     timings = report.get("timings_s", {})
     flips = quality.get("flipped_triangles", {})
-    folds = quality.get("folds_removed", {})
-    found = sum(entry.get("triangles", 0) for entry in folds.values())
-    left = sum(entry.get("remaining", 0) for entry in folds.values())
-    unfolded = f"opened {found - left} of {found} folds the transfer added, " if folds else ""
+    from faceapp.pipeline.transfer import folds_totals
+
+    found, left = folds_totals(quality)
+    unfolded = f"opened {found - left} of {found} folds the transfer added, " if "folds_removed" in quality else ""
     lines = [f"{out}: registration {reg.get('status')} (fit p95 {100 * reg.get('fit_error', {}).get('p95', 0):.2f}% "
              f"of face size); {transfer.get('shape_count')} shapes and AUs by {transfer.get('method')} "
              f"(transfer {timings.get('transfer', 0):.2f} s, unfold {timings.get('unfold', 0):.2f} s, "
