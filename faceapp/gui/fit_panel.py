@@ -396,7 +396,9 @@ class FitPanel(QWidget):
         if fit[0] != self._fit_number:           # a second fit (unsure head coverage) starts over
             self._fit_number, self._steps_in_fit = fit[0], 0
         self._steps_in_fit += 1
-        self._fit_progress = (fit[0] + min(1.0, self._steps_in_fit / self._total)) / fit[1]
+        # never back: the first steps can arrive before the run knows it will fit twice
+        self._fit_progress = max(self._fit_progress,
+                                 (fit[0] + min(1.0, self._steps_in_fit / self._total)) / fit[1])
         first = self._pending_step is None
         self._pending_step = step
         if first:  # draw only the newest step, at most every STEP_DRAW_INTERVAL (or STEP_DRAW_SHARE)
