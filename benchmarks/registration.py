@@ -1,7 +1,7 @@
 """Registration benchmark: accuracy and speed on ground-truth faces, trimesh side by side, shared targets.
 
     python benchmarks/registration.py [--quick] [--cases a,b] [--no-trimesh] [--no-shared]
-                                      [--trimesh-cases a,b] [--option key=value ...]
+                                      [--trimesh-cases a,b] [--repeat N] [--option key=value ...]
 
 Prints one table. Rows:
 
@@ -16,7 +16,10 @@ Prints one table. Rows:
   normals (``use_vertex_normals=False``: trimesh's interpolated normals turn NaN on slivers of the
   decimated targets and amberg's system becomes singular) and the distance threshold set to 10%
   of the face size; they take 5-60 s each, so only
-  :data:`TRIMESH_CASES` (``--quick``: the first two) run, listed in the table;
+  :data:`TRIMESH_CASES` (``--quick``: the first two) run, listed in the table. On these cases
+  both faceapp and trimesh run ``--repeat`` times (default 3) and every time shown is the fastest
+  run's: this machine's speed drifts by up to 50% within minutes, and the minimum is the
+  usual estimate of what the code itself costs. The speed ratio is printed below the table;
 - ``shared``: every shared target with a landmark file ``tests/data/landmarks/<folder>.json``
   (others are listed as skipped): fit error, flipped triangles, status and time.
 
@@ -97,26 +100,44 @@ def print_groups(rows) -> None:
                   f"inner p95 mean {np.mean(inner):.2f} ({min(inner):.2f}-{max(inner):.2f}); goal p95 <= {goal:.0f}")
 
 
+def print_speed_ratios(rows) -> None:
+    """trimesh's time over faceapp's on every case both ran (goal: 10x nricp_amberg)."""
+    faceapp = {r["case"]: r for r in rows if r.get("method") == "faceapp" and r.get("kind") == "gt"}
+    for method in ("amberg", "sumner"):
+        parts = []
+        for r in rows:
+            mine = faceapp.get(r["case"])
+            if r.get("method") == method and "corr" in r and mine is not None:
+                better = mine["corr"]["p95"] <= r["corr"]["p95"] and mine["fit"]["mean"] <= r["fit"]["mean"]
+                parts.append(f"{r['case']} {r['t_total'] / mine['t_total']:.1f}x"
+                             + ("" if better else " (faceapp's error not lower)"))
+        if parts:
+            print(f"faster than nricp_{method}: " + ", ".join(parts) + (" (goal >= 10x)" if method == "amberg" else ""))
+
+
 def _pct(x) -> str:
     return "-" if x is None or x != x else f"{100 * x:.2f}"
 
 
-def run_faceapp(case, template, options):
-    """faceapp on one ground-truth case: (row dict, RegistrationResult)."""
+def run_faceapp(case, template, options, repeat: int = 1):
+    """faceapp on one ground-truth case, timed ``repeat`` times: (row dict, RegistrationResult,
+    SurfaceIndex) with the fastest run's times (the runs give the same result)."""
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
     from faceapp.core.nonrigid import register
     from faceapp.pipeline.register import template_to_target
 
-    t0 = time.perf_counter()
-    index = SurfaceIndex.from_mesh(case.mesh)
-    t_index = time.perf_counter() - t0
-    result = register(index, case.landmarks, template, options)
-    total = time.perf_counter() - t0
+    runs = []
+    for _ in range(max(repeat, 1)):
+        t0 = time.perf_counter()
+        index = SurfaceIndex.from_mesh(case.mesh)
+        t_index = time.perf_counter() - t0
+        result = register(index, case.landmarks, template, options)
+        runs.append((time.perf_counter() - t0, t_index, result.timings_s))
+    total, t_index, t = min(runs, key=lambda run: run[0])
     corr = _correspondence(result.dense, case, template)
     errors, covered = template_to_target(result.dense, index)
     fit = metrics.error_summary(errors[covered], case.face_size)
-    t = result.timings_s
     row = {"kind": "gt", "case": case.name, "method": "faceapp", "corr": corr, "fit": fit, "group": _group(case),
            "flipped": metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles),
            "flipped_truth": metrics.flipped_triangles(template.dense.neutral, case.true_positions["dense"],
@@ -126,8 +147,9 @@ def run_faceapp(case, template, options):
     return row, result, index
 
 
-def run_trimesh(case, template, result, index, method: str):
-    """trimesh's nricp_amberg / nricp_sumner from faceapp's rigid start (similarity)."""
+def run_trimesh(case, template, result, index, method: str, repeat: int = 1):
+    """trimesh's nricp_amberg / nricp_sumner from faceapp's rigid start (similarity), timed
+    ``repeat`` times (the fastest run's time)."""
     import trimesh
 
     from faceapp.core import metrics
@@ -141,15 +163,18 @@ def run_trimesh(case, template, result, index, method: str):
     # point clouds: trimesh needs use_faces=False; meshes: its interpolated vertex normals turn
     # NaN on the decimated targets' slivers and make amberg's system singular, so face normals
     extra = {"use_faces": False} if case.mesh.is_points else {"use_vertex_normals": False}
-    t0 = time.perf_counter()
-    try:
-        vertices = fn(source, target, source_landmarks=(np.asarray(level.landmark_triangles),
-                                                        np.asarray(level.landmark_barycentric)),
-                      target_positions=case.landmarks, distance_threshold=0.1 * case.face_size, **extra)
-    except Exception as error:  # noqa: BLE001 - a benchmark row records a competitor's failure
-        return {"kind": method, "case": case.name, "method": method, "error": f"{type(error).__name__}: {error}",
-                "t_total": time.perf_counter() - t0}
-    total = time.perf_counter() - t0
+    times = []
+    for _ in range(max(repeat, 1)):
+        t0 = time.perf_counter()
+        try:
+            vertices = fn(source, target, source_landmarks=(np.asarray(level.landmark_triangles),
+                                                            np.asarray(level.landmark_barycentric)),
+                          target_positions=case.landmarks, distance_threshold=0.1 * case.face_size, **extra)
+        except Exception as error:  # noqa: BLE001 - a benchmark row records a competitor's failure
+            return {"kind": method, "case": case.name, "method": method,
+                    "error": f"{type(error).__name__}: {error}", "t_total": time.perf_counter() - t0}
+        times.append(time.perf_counter() - t0)
+    total = min(times)
     vertices = np.asarray(vertices, dtype=np.float64)
     corr = _correspondence(vertices, case, template)
     errors, covered = template_to_target(vertices, index)
@@ -228,6 +253,8 @@ def main(argv=None) -> int:
     parser.add_argument("--trimesh-cases", help="comma-separated cases for nricp_amberg/nricp_sumner")
     parser.add_argument("--no-trimesh", action="store_true", help="skip trimesh's nricp_amberg/nricp_sumner")
     parser.add_argument("--no-shared", action="store_true", help="skip the shared targets")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="runs of faceapp and of trimesh on the trimesh cases; times are the fastest run's")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="override a RegistrationOptions field (JSON value)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
@@ -247,11 +274,13 @@ def main(argv=None) -> int:
     rows = []
     for name in names:
         case = ground_truth.make_case(name, template)
-        row, result, index = run_faceapp(case, template, options)
+        compared = not args.no_trimesh and name in trimesh_cases
+        repeat = args.repeat if compared else 1
+        row, result, index = run_faceapp(case, template, options, repeat)
         rows.append(row)
-        if not args.no_trimesh and name in trimesh_cases:
+        if compared:
             for method in ("amberg", "sumner"):
-                rows.append(run_trimesh(case, template, result, index, method))
+                rows.append(run_trimesh(case, template, result, index, method, repeat))
         print(f"... {name} done", file=sys.stderr, flush=True)
     skipped = []
     if not args.no_shared:
@@ -260,7 +289,9 @@ def main(argv=None) -> int:
     print_table(rows)
     print_groups(rows)
     if not args.no_trimesh:
-        print(f"trimesh runs on: {', '.join(c for c in trimesh_cases if c in names) or 'none'}")
+        print(f"trimesh runs on: {', '.join(c for c in trimesh_cases if c in names) or 'none'} "
+              f"(fastest of {args.repeat} runs each, faceapp's too)")
+        print_speed_ratios(rows)
     if skipped:
         print(f"shared targets skipped (no tests/data/landmarks/<folder>.json): {', '.join(skipped)}")
     if args.json:

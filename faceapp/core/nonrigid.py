@@ -888,17 +888,17 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             projected, offset = _data_targets(x, matches, index.is_points)
             rhs = (fit.pad_rows(w[:, None] * projected) + b * fit.smooth_rhs(x) + c * landmark_rhs
                    + m * fit.membrane_rest)
-            diagonal = np.zeros(fit.size)
-            diagonal[:n] = w
-            matrix = base + sp.diags(diagonal + 1e-9 * (1.0 + b))
+            diagonal = np.full(fit.size, 1e-9 * (1.0 + b))
+            diagonal[:n] += w
             key = (b, c, m, step_index if release != 1.0 else 0)
             changed = (np.count_nonzero(w != factor_weights) / n) if factor_weights is not None else 1.0
             if factor is None or key != factor_key or changed > options.refactor_fraction:
+                matrix = base + sp.diags(diagonal)
                 factor = RefactorableFactor(matrix) if factor is None else factor.refactor(matrix)
                 factor_key, factor_weights = key, w
                 z_new = factor.solve(rhs)
-            else:
-                z_new = z + factor.solve(rhs - matrix @ z)
+            else:                                   # one refinement step on the factor of a nearby matrix
+                z_new = z + factor.solve(rhs - base @ z - diagonal[:, None] * z)
             x_new = z_new[:n]
             move = float(np.quantile(np.linalg.norm(x_new - x, axis=1), options.convergence_quantile))
             x, z = x_new, z_new
