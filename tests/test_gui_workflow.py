@@ -307,11 +307,26 @@ def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_d
         close_window(win)
 
 
+def _lip_gap(win, weight: float) -> float:
+    """Median distance between the cut mouth's copied vertices and the vertices they copy, with
+    AU27 (jawOpen) at ``weight`` in the preview (0 at neutral: the two rims lie on each other)."""
+    opened = win.opened
+    n = win.target.mesh.n_vertices
+    frame = win.animator.preview_frame({"AU27": weight})  # mouth stretch: jawOpen
+    return float(np.median(np.linalg.norm(frame[n:] - frame[opened.copied_from], axis=1)))
+
+
 @pytest.mark.slow
-def test_expressions_panel_says_a_scans_mouth_is_closed(qtbot, tmp_path, shared_data):
-    """demosthenes' lips are one surface: after the fit, the Expressions panel says so and how to
-    cut them open (walt-head's open mouth gets no such line: test_au_sliders_preview_on_the_target)."""
+def test_a_scans_closed_mouth_is_cut_open_in_the_expressions_step(qtbot, tmp_path, shared_data):
+    """demosthenes' lips are one surface: after the fit, the Expressions panel says so; ticking
+    the cut transfers again onto the target cut open along the template's lip line, so jawOpen
+    opens the mouth; the fit map, the exports and a saved project follow the cut mesh. Changing
+    the method transfers again with it. (walt-head's open mouth gets no closed-mouth line:
+    test_au_sliders_preview_on_the_target.)"""
+    from faceapp.io.meshes import load_mesh
+
     win = new_window(qtbot, tmp_path)
+    other = None
     try:
         assert win.open_file(next((shared_data / "targets" / "demosthenes").glob("*.obj")))
         assert win.load_landmarks(LANDMARKS / "demosthenes.json")
@@ -319,10 +334,75 @@ def test_expressions_panel_says_a_scans_mouth_is_closed(qtbot, tmp_path, shared_
         assert win.fit_panel.run()
         wait_until(lambda: win.project.expression_deltas is not None, timeout=300)
         win.select_step("expressions")
-        assert "mouth" in win.transfer.fused_opening_names
-        text = win.expression_panel.status.text()
-        assert "The target's mouth is closed (one surface)" in text and "--cut-openings" in text
+        panel = win.expression_panel
+        n = win.target.mesh.n_vertices
+        assert "mouth" in win.transfer.fused_opening_names and win.expression_mesh is win.target.mesh
+        text = panel.status.text()
+        assert "The target's mouth is closed (one surface)" in text and "Cut closed lips" in text
+        stretched = win.project.expression_deltas[win.project.expression_names.index("jawOpen")]
+
+        panel.set_transfer(cut_openings=True)  # the user ticks the box
+        assert win.project.expression_deltas is None and win.project.dirty
+        wait_until(lambda: win.project.expression_deltas is not None, timeout=300)
+        cut = win.expression_mesh
+        assert cut.n_vertices > n and win.scene.target is cut
+        assert win.project.expression_deltas.shape[1] == cut.n_vertices
+        assert win.opened.info["mouth"]["cut_vertices"] > 0
+        assert sum(entry["cut_vertices"] for entry in win.opened.info.values()) == cut.n_vertices - n
+        assert "Cut open along the template's lines: the mouth" in panel.status.text()
+        assert "mouth is closed" not in panel.status.text()
+        assert "cut open" in win.mesh_label.text()
+        np.testing.assert_array_equal(cut.vertices[:n], win.target.mesh.vertices)
+        face_size = win.project.results.face_size
+        assert _lip_gap(win, 0.0) == 0.0
+        assert _lip_gap(win, 1.0) > 0.02 * face_size, "jawOpen should open the cut mouth"
+        # the uncut transfer could only stretch the lips: upper and lower rim moved together
+        assert float(np.median(np.linalg.norm(stretched[win.opened.copied_from], axis=1))) > 0
+        panel.set_weight("AU27", 1.0)
+        assert np.allclose(win.scene.target_polydata.points, win.animator.preview_frame(win.project.preview))
+        # the target's fit map is drawn on the cut mesh, each copy with its original's value
+        win.maps_panel.choose("fit_target", units="mesh")
+        values = win.scene.map_state[1]
+        assert len(values) == cut.n_vertices
+        np.testing.assert_array_equal(values[n:], values[win.opened.copied_from])
+
+        # the shapes export writes the cut mesh
+        win.select_step("export")
+        dialog = win.open_export_dialog()
+        dialog.set_formats(["shapes"])
+        dialog.folder_edit.setText(str(tmp_path / "cut"))
+        assert dialog.start()
+        wait_until(lambda: not dialog.running, timeout=300)
+        assert dialog.error is None, dialog.error
+        jaw = load_mesh(tmp_path / "cut" / "shapes" / "jawOpen.ply").mesh
+        assert jaw.n_vertices == cut.n_vertices
+        report = json.loads((tmp_path / "cut" / "report.json").read_text())
+        assert report["target"]["vertices"] == cut.n_vertices
+        dialog.close()
+
+        # a saved project opens with the cut (and transfers onto the cut mesh again)
+        path = win.save_project(tmp_path / "demosthenes.faceapp")
+        other = new_window(qtbot, tmp_path)
+        assert other.open_file(path)
+        assert other.project.transfer_settings.cut_openings
+        wait_until(lambda: other.project.expression_deltas is not None, timeout=300)
+        assert other.expression_mesh.n_vertices == cut.n_vertices
+        assert other.expression_panel.cut_check.isChecked()
+
+        # another method: the expressions are transferred again with it
+        before = win.transfer
+        win.select_step("expressions")
+        panel.set_transfer(method="copy")
+        wait_until(lambda: win.project.expression_deltas is not None and win.transfer is not before, timeout=300)
+        assert win.transfer.method == "copy" and win.expression_mesh.n_vertices == cut.n_vertices
+        # untick: back on the target itself
+        panel.set_transfer(cut_openings=False)
+        assert win.scene.target is win.target.mesh
+        wait_until(lambda: win.project.expression_deltas is not None, timeout=300)
+        assert win.project.expression_deltas.shape[1] == n and win.scene.target is win.target.mesh
     finally:
+        if other is not None:
+            close_window(other)
         close_window(win)
 
 

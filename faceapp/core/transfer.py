@@ -63,6 +63,28 @@ from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triang
 
 METHODS = ("copy", "paper", "localmap", "sumner")
 DEFAULT_METHOD = "localmap"
+
+
+@dataclass(frozen=True)
+class TransferSettings:
+    """The user's choices for putting the expressions on one target (the GUI's, saved in its project).
+
+    method       : a :data:`METHODS` name
+    unfold       : open the folds the transfer and the mapping add (docs/adr/0010-unfolding-shapes.md)
+    cut_openings : cut the target's fused lips and lids open first (scans), so the shapes that
+                   open the mouth or the eyes open them
+    """
+
+    method: str = DEFAULT_METHOD
+    unfold: bool = True
+    cut_openings: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown transfer method {self.method!r}: choose one of {', '.join(METHODS)}")
+        for name in ("unfold", "cut_openings"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 RIM_ANCHORS = ("copy", "still")
 LOCALMAP_PRIORS = ("affine", "similarity")
 

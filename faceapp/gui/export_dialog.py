@@ -40,17 +40,21 @@ def registration_of(results):
 
 
 def export_job(target, landmarks, registration, transfer, template, clips, out_dir, formats, options=None,
-               progress=None, cancel=None, name: str = "face"):
+               progress=None, cancel=None, name: str = "face", transfer_settings=None):
     """What the dialog runs in its worker: :func:`faceapp.pipeline.job.run_job` (``faceapp run``'s
-    job) with the window's target, landmarks, fit and transfer given, so only the export stage
-    runs; returns {output: [written paths]}.
+    job) with the window's target (its mesh the one the expressions are on: cut open or not),
+    landmarks, fit and transfer given, so only the export stage runs; returns {output: [written paths]}.
 
     progress : ``progress(fraction, message)``; cancel : ``cancel() -> bool``
+    transfer_settings : the TransferSettings the transfer was made with (recorded in the report)
     """
+    from faceapp.core.transfer import TransferSettings
     from faceapp.pipeline.job import JobSettings, run_job
 
+    chosen = transfer_settings or TransferSettings()
     settings = JobSettings(out_dir=out_dir, landmarks=landmarks, exports=tuple(formats), clips=dict(clips),
-                           registration_options=options, name=name)
+                           registration_options=options, name=name, method=chosen.method,
+                           unfold=chosen.unfold, cut_openings=chosen.cut_openings)
     relay = None if progress is None else (lambda event: progress(event.fraction, event.message))
     result = run_job(settings, relay, cancel, template=template, target=target, landmarks=landmarks,
                      registration=registration, transfer=transfer)
@@ -178,10 +182,11 @@ class ExportDialog(QDialog):
         self.cancel_button.setText("Cancel")
         registration = window.registration if window.registration is not None else \
             registration_of(window.project.results)
-        self.worker = start_worker(export_job, window.target, window.project.landmark_set(), registration,
-                                   window.transfer, window.template, clips, folder, formats,
+        self.worker = start_worker(export_job, window.expression_target(), window.project.landmark_set(),
+                                   registration, window.transfer, window.template, clips, folder, formats,
                                    options=window.project.options, progress=self.relay.report,
                                    cancel=self._cancel.is_set, name=self.name_edit.text().strip() or "face",
+                                   transfer_settings=window.project.transfer_settings,
                                    on_return=self._on_done, on_error=self._on_error, on_finish=self._on_finish)
         window.set_busy("export", "Exporting")
         return True

@@ -6,38 +6,69 @@ the conformed template and mapped onto the target. The panel lists the template'
 number, name, side); moving a slider sets the project's preview weight and the window shows
 ``neutral + sum_k w_k D_k`` on the target at once (:class:`faceapp.gui.timeline.Animator`).
 Selecting a row selects that AU for the deviation colour map.
+
+Above the table, the project's transfer settings (:class:`faceapp.core.transfer.TransferSettings`,
+saved with it): the method, the unfolding, and cutting a scan's fused lips and eyelids open
+(:func:`faceapp.pipeline.transfer.transfer_to_opened_target`). Changing one transfers again; with
+the cut, the expressions, the viewport and the exports are on the cut mesh (more vertices: the
+window's :attr:`~faceapp.gui.main_window.MainWindow.expression_mesh`).
 """
 
 from __future__ import annotations
 
 import faceapp.gui  # noqa: F401
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton, QSlider,
-                               QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QComboBox, QHBoxLayout, QHeaderView, QLabel,
+                               QPushButton, QSlider, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
 
 SLIDER_STEPS = 100
 SIDE_NAMES = {"L": "left", "R": "right", "both": "both"}
 
 
-def transfer_job(mesh, conformed, template, face_size: float):
-    """Transfer every source shape and AU onto ``mesh`` (a worker-thread job); returns the TargetTransfer."""
-    from faceapp.pipeline.transfer import transfer_to_target
+def transfer_job(mesh, conformed, template, face_size: float, settings=None):
+    """Transfer every source shape and AU onto ``mesh`` with ``settings`` (a TransferSettings;
+    None: the defaults), cutting its fused lips and lids open first when they say so (a
+    worker-thread job); returns (TargetTransfer, OpeningCut: the mesh the expressions are on)."""
+    from faceapp.core.transfer import TransferSettings
+    from faceapp.pipeline.transfer import transfer_to_opened_target
 
-    return transfer_to_target(mesh, conformed, template, face_size=face_size, quality=False)
+    settings = settings or TransferSettings()
+    return transfer_to_opened_target(mesh, conformed, template, face_size=face_size,
+                                     cut_openings=settings.cut_openings, method=settings.method,
+                                     unfold=settings.unfold, quality=False)
+
+
+def opening_names(openings) -> str:
+    """"mouth", "mouth and left eye", "mouth, left eye and right eye" of opening keys
+    ("mouth", "eye_L", "eye_R")."""
+    words = [OPENING_WORDS.get(name, name) for name in openings]
+    return " and ".join(words) if len(words) < 3 else f"{', '.join(words[:-1])} and {words[-1]}"
 
 
 def fused_note(openings) -> str:
     """One line about the target's fused openings ("mouth", "eye_L", ...), or ""."""
     if not openings:
         return ""
-    names = " and ".join(OPENING_WORDS.get(name, name) for name in openings)
     one = len(openings) == 1
     it = "it" if one else "them"
-    return (f"The target's {names} {'is' if one else 'are'} closed (one surface), so the shapes that open "
-            f"{it} only stretch {it}; faceapp run --cut-openings cuts {it} open.")
+    return (f"The target's {opening_names(openings)} {'is' if one else 'are'} closed (one surface), so the "
+            f"shapes that open {it} only stretch {it}: tick \u201c{CUT_LABEL}\u201d to cut {it} open.")
+
+
+def cut_note(info) -> str:
+    """One line about the openings a cut opened ({opening: {"cut_vertices", ...}}), or ""."""
+    opened = {name: entry["cut_vertices"] for name, entry in (info or {}).items() if entry.get("cut_vertices")}
+    if not opened:
+        return ""
+    split = sum(opened.values())
+    return (f"Cut open along the template's lines: the {opening_names(opened)} ({split:,} vertices split); "
+            "the expressions and the exports are on the cut mesh.")
 
 
 OPENING_WORDS = {"mouth": "mouth", "eye_L": "left eye", "eye_R": "right eye"}
+CUT_LABEL = "Cut closed lips and eyelids open"
+METHOD_LABELS = {"localmap": "local map (default)", "paper": "the paper's 1-ring transforms",
+                 "copy": "plain copy", "sumner": "Sumner-Popovi\u0107 deformation transfer"}
 
 
 class ExpressionPanel(QWidget):
@@ -54,6 +85,7 @@ class ExpressionPanel(QWidget):
         self.status.setObjectName("expression-status")
         self.status.setWordWrap(True)
         layout.addWidget(self.status)
+        layout.addLayout(self._build_settings())
         entries = self.template.aus if self.template is not None else ()
         self.keys = [entry.key for entry in entries]
         self.table = QTableWidget(len(entries), 5)
@@ -101,6 +133,83 @@ class ExpressionPanel(QWidget):
         self.project.changed.connect(self._on_project_changed)
         self.refresh()
 
+    def _build_settings(self) -> QVBoxLayout:
+        """The transfer settings (the project's TransferSettings): method, unfolding, cutting."""
+        from faceapp.core.transfer import METHODS
+
+        box = QVBoxLayout()
+        row = QHBoxLayout()
+        row.addWidget(QLabel("Method"))
+        self.method_combo = QComboBox()
+        self.method_combo.setObjectName("transfer-method")
+        self.method_combo.setToolTip("How each source expression is carried onto this face "
+                                     "(faceapp run --method); the local map keeps a stretched face's "
+                                     "expressions stretched alike")
+        for method in METHODS:
+            self.method_combo.addItem(METHOD_LABELS.get(method, method), method)
+        self.method_combo.currentIndexChanged.connect(self._on_settings)
+        row.addWidget(self.method_combo, 1)
+        box.addLayout(row)
+        self.unfold_check = QCheckBox("Open the folds the transfer adds")
+        self.unfold_check.setObjectName("transfer-unfold")
+        self.unfold_check.setToolTip("Untangle the triangles a shape turns over on this face although the "
+                                     "source shape does not (off: faceapp run --no-unfold, linear shapes)")
+        self.unfold_check.toggled.connect(self._on_settings)
+        box.addWidget(self.unfold_check)
+        self.cut_check = QCheckBox(CUT_LABEL)
+        self.cut_check.setObjectName("transfer-cut")
+        self.cut_check.setToolTip("A scan's lips and eyelids are often one surface: cut it along the fitted "
+                                  "template's lip and lid lines so that jawOpen and the blinks open them "
+                                  "(faceapp run --cut-openings). The exports then write the cut mesh.")
+        self.cut_check.toggled.connect(self._on_settings)
+        box.addWidget(self.cut_check)
+        self._show_settings()
+        return box
+
+    def _show_settings(self) -> None:
+        settings = self.project.transfer_settings
+        self._updating = True
+        try:
+            self.method_combo.setCurrentIndex(max(self.method_combo.findData(settings.method), 0))
+            self.unfold_check.setChecked(settings.unfold)
+            self.cut_check.setChecked(settings.cut_openings)
+        finally:
+            self._updating = False
+        usable = self.window.template is not None and self.project.results is not None
+        for widget in (self.method_combo, self.unfold_check, self.cut_check):
+            widget.setEnabled(usable)
+
+    def _on_settings(self, *_args) -> None:
+        if self._updating:
+            return
+        from faceapp.core.transfer import TransferSettings
+
+        self.project.set_transfer_settings(TransferSettings(
+            method=self.method_combo.currentData(), unfold=self.unfold_check.isChecked(),
+            cut_openings=self.cut_check.isChecked()))
+
+    def set_transfer(self, method: str | None = None, unfold: bool | None = None,
+                     cut_openings: bool | None = None) -> None:
+        """Change the transfer settings through the controls (as the user would)."""
+        if method is not None:
+            self.method_combo.setCurrentIndex(self.method_combo.findData(method))
+        if unfold is not None:
+            self.unfold_check.setChecked(unfold)
+        if cut_openings is not None:
+            self.cut_check.setChecked(cut_openings)
+
+    def notes(self) -> list[str]:
+        """What the status line says about the transfer: folds opened, openings closed or cut."""
+        window = self.window
+        transfer = window.transfer
+        if transfer is None:
+            return []
+        notes = [transfer.folds_summary()]
+        if self.project.transfer_settings.cut_openings and window.opened is not None:
+            notes.append(cut_note(window.opened.info) or "No closed lips or eyelids found to cut: they are open.")
+        notes.append(fused_note(transfer.fused_opening_names))
+        return [note for note in notes if note]
+
     def blocker(self) -> str | None:
         """Why the AUs cannot be previewed now, or None."""
         if self.window.template is None:
@@ -119,11 +228,9 @@ class ExpressionPanel(QWidget):
             self.status.setText(reason)
         else:
             n = len(self.project.expression_names)
-            transfer = self.window.transfer
-            notes = [] if transfer is None else [transfer.folds_summary(), fused_note(transfer.fused_opening_names)]
             self.status.setText("\n".join([f"{n} shapes and AUs on the target. Move a slider to preview any "
-                                           "combination; select a row for its deviation map."]
-                                          + [note for note in notes if note]))
+                                           "combination; select a row for its deviation map."] + self.notes()))
+        self._show_settings()
         self._updating = True
         try:
             for key, slider in self.sliders.items():
@@ -161,5 +268,5 @@ class ExpressionPanel(QWidget):
         self.window.show_preview()
 
     def _on_project_changed(self, aspect: str) -> None:
-        if aspect in ("results", "expressions", "selection"):
+        if aspect in ("results", "expressions", "selection", "transfer"):
             self.refresh()

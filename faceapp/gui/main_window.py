@@ -141,6 +141,8 @@ class MainWindow(QMainWindow):
         self.target = None  # faceapp.pipeline.target.Target once a file is open
         self.target_axes = None  # (up, forward) signed axis names of the target, once estimated
         self.transfer = None  # faceapp.pipeline.transfer.TargetTransfer of the current fit
+        self.opened = None  # the transfer's OpeningCut: the mesh the expressions are on (target or cut copy)
+        self._transfer_generation = 0  # bumped by every transfer started: a superseded one's result is dropped
         self.registration = None  # the TargetRegistration of a fit run in this window (None after a load)
         self.animator = None  # faceapp.gui.timeline.Animator over the transfer's deltas
         self.display = "neutral"  # what the target shows: "neutral", "preview" (sliders) or "clip"
@@ -497,11 +499,16 @@ class MainWindow(QMainWindow):
         else:
             scene.add_target_actor()
             scene.update_template(render=False)
-        mesh = self.target.mesh
-        self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, {mesh.n_faces:,} faces")
+        self._show_mesh_label()
         self.draw_landmarks(render=False)
         self._apply_style(render=False)
         self.reset_camera()
+
+    def _show_mesh_label(self) -> None:
+        mesh = self.expression_mesh
+        added = mesh.n_vertices - self.target.mesh.n_vertices
+        cut = f" (cut open: {added:,} vertices added)" if added else ""
+        self.mesh_label.setText(f"{self.target.path.name}: {mesh.n_vertices:,} vertices, {mesh.n_faces:,} faces{cut}")
 
     @property
     def showing_target(self) -> bool:
@@ -510,8 +517,56 @@ class MainWindow(QMainWindow):
     def shown_mesh(self) -> Mesh | None:
         """The mesh in the viewport now (the target, or the template when it is shown)."""
         if self.showing_target:
-            return self.target.mesh
+            return self.expression_mesh
         return self.template_mesh
+
+    @property
+    def expression_mesh(self) -> Mesh | None:
+        """The mesh the expressions are on: the target, or its copy cut open along fused lips and
+        lids (the Expressions step's setting)."""
+        if self.opened is not None:
+            return self.opened.mesh
+        return None if self.target is None else self.target.mesh
+
+    def expression_target(self):
+        """The loaded Target with the expressions' mesh (what the exports write)."""
+        from dataclasses import replace
+
+        return None if self.target is None else replace(self.target, mesh=self.expression_mesh)
+
+    def on_shown_mesh(self, values: np.ndarray) -> np.ndarray:
+        """Per-vertex values of the loaded target (N,) for the shown mesh: a cut mesh's copies
+        take the value of the vertex they copy."""
+        if self.opened is not None and len(values) != self.opened.mesh.n_vertices:
+            return np.asarray(values)[self.opened.vertex_source]
+        return values
+
+    def _drop_transfer(self) -> None:
+        """Forget the transferred expressions (a new fit, target or transfer setting); a cut mesh
+        in the viewport gives way to the target again."""
+        self._transfer_generation += 1
+        self.transfer = self.animator = self.opened = None
+        self.transfer_running = False
+        self.set_busy("transfer", None)
+        self._show_expression_mesh()
+
+    def _show_expression_mesh(self) -> None:
+        """Put :attr:`expression_mesh` in the viewport when another mesh is there (the camera,
+        landmarks, template and colour map stay)."""
+        mesh = self.expression_mesh
+        if mesh is None or self.scene.target is None or self.scene.target is mesh:
+            return
+        axes = self.scene.axes
+        self.scene.set_target(mesh)
+        self.scene.axes = axes
+        self._place_template()
+        if self.showing_target:
+            self.draw_landmarks(render=False)
+            self._apply_style(render=False)
+            self._show_mesh_label()
+            self.maps_panel.apply()
+        else:
+            self.show_template_face()
 
     def reset_camera(self) -> None:
         """Frame the shown mesh from the front (View > Reset camera, key F)."""
@@ -711,8 +766,15 @@ class MainWindow(QMainWindow):
             if self.project.results is None and self.scene.template_mode != "hidden" and self.showing_target:
                 self._place_template()
                 self.scene.update_template(render=False)
+        elif aspect == "transfer":
+            self.timeline.pause()
+            self._drop_transfer()
+            self.display = "neutral"
+            self.scene.reset_target_vertices()
+            if self.project.results is not None:
+                self.start_transfer()
         elif aspect == "results":
-            self.transfer = self.animator = None
+            self._drop_transfer()
             if self.fit_panel.last_registration is not None and self.project.results is not None and \
                     self.fit_panel.last_results is self.project.results:
                 self.registration = self.fit_panel.last_registration
@@ -736,18 +798,28 @@ class MainWindow(QMainWindow):
         results, target = self.project.results, self.target
         if results is None or target is None or self.template is None:
             return
+        settings = self.project.transfer_settings
+        self._transfer_generation += 1
+        generation = self._transfer_generation
         self.transfer_running = True
         self.set_busy("transfer", "Transferring the expressions")
-        self.statusBar().showMessage("Transferring the expressions to the target...")
+        cutting = "Cutting the closed lips and eyelids open and transferring" if settings.cut_openings \
+            else "Transferring"
+        self.statusBar().showMessage(f"{cutting} the expressions to the target ({settings.method})...")
+
+        def current() -> bool:
+            return (not self.closed and generation == self._transfer_generation and self.target is target
+                    and self.project.results is results)
 
         def done(outcome):
-            if self.closed or self.target is not target or self.project.results is not results:
+            if not current():
                 return
             from faceapp.gui.timeline import Animator
 
-            transfer, proxy = outcome
-            self.transfer = transfer
-            self.animator = Animator(target.mesh.vertices, transfer.names, transfer.target_deltas, proxy)
+            transfer, opened, proxy = outcome
+            self.transfer, self.opened = transfer, opened
+            self.animator = Animator(opened.mesh.vertices, transfer.names, transfer.target_deltas, proxy)
+            self._show_expression_mesh()
             self.project.set_expressions(transfer.names, transfer.target_deltas)
             self.statusBar().showMessage(f"{len(transfer.names)} shapes and AUs transferred to the target", 6000)
             self.expression_panel.refresh()
@@ -757,18 +829,20 @@ class MainWindow(QMainWindow):
                 self.show_clip_frame()
 
         def failed(error):
-            if not self.closed and self.target is target:
+            if current():
                 self.show_error("Expression transfer failed", error_text(error))
 
         def finished():
+            if self.closed or generation != self._transfer_generation:
+                return
             self.transfer_running = False
             self.set_busy("transfer", None)
-            if not self.closed:
-                self.update_steps()
-                self.expression_panel.refresh()
+            self.update_steps()
+            self.expression_panel.refresh()
 
         self._transfer_worker = start_worker(playback_job, target.mesh, results.conformed, self.template,
-                                             results.face_size, on_return=done, on_error=failed, on_finish=finished)
+                                             results.face_size, settings, on_return=done, on_error=failed,
+                                             on_finish=finished)
 
     def show_preview(self) -> None:
         """The target with the AU sliders' weights (the Expressions step)."""
@@ -972,7 +1046,8 @@ class MainWindow(QMainWindow):
         self.timeline.pause()
         self.target = target
         self.target_axes = None
-        self.transfer = self.animator = None
+        self._transfer_generation += 1
+        self.transfer = self.animator = self.opened = None
         self.registration = None
         self.display = "neutral"
         self._show_counts(target)

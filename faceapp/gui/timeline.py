@@ -109,14 +109,17 @@ class Animator:
         return self.evaluator.frame(weights[frame], out=self.buffer)
 
 
-def playback_job(mesh, conformed, template, face_size: float):
-    """Worker job after a fit: (TargetTransfer of every shape and AU, PlaybackProxy of ``mesh`` or None)."""
+def playback_job(mesh, conformed, template, face_size: float, settings=None):
+    """Worker job after a fit: (TargetTransfer of every shape and AU, OpeningCut whose mesh they
+    are on: ``mesh`` or its cut copy, PlaybackProxy of that mesh or None); ``settings``: the
+    project's TransferSettings."""
     from faceapp.gui.expression_panel import transfer_job
     from faceapp.session.timeline import playback_proxy
 
-    transfer = transfer_job(mesh, conformed, template, face_size)
-    proxy = playback_proxy(mesh.vertices, None if mesh.is_points else mesh.triangles)
-    return transfer, proxy
+    transfer, opened = transfer_job(mesh, conformed, template, face_size, settings)
+    shown = opened.mesh
+    proxy = playback_proxy(shown.vertices, None if shown.is_points else shown.triangles)
+    return transfer, opened, proxy
 
 
 class TimelineBar(QWidget):

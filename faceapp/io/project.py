@@ -11,6 +11,7 @@ The JSON document::
      "landmarks": {... a faceapp landmark file (faceapp.io.landmarks) ...},
      "current_landmark": "nose_tip",
      "registration": {"options": {... RegistrationOptions, schedules as [stiffness, weight, iterations] ...}},
+     "transfer": {"method": "localmap", "unfold": true, "cut_openings": false},
      "results": {"sidecar": "bust.faceapp.npz", "token": "hex", "arrays": ["conformed", ...],
                  "info": {"face_size": 12.3, ...}},
      "clips": {... an emotion set (faceapp.io.emotions) ...},
@@ -33,7 +34,7 @@ import json
 import os
 import uuid
 import zipfile
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -86,6 +87,7 @@ class ProjectData:
     landmarks        : LandmarkSet (placed ones only; confidence of proposed ones)
     current_landmark : the landmark to place next, or None
     options          : faceapp.core.nonrigid.RegistrationOptions
+    transfer         : faceapp.core.transfer.TransferSettings (the defaults in files without one)
     results          : {name: array} numeric results ({} when none)
     results_info     : JSON-ready facts about the results (face size, report...)
     clips            : {name: faceapp.core.curves.Clip} the clips being edited ({} for the presets)
@@ -104,6 +106,7 @@ class ProjectData:
     selection: dict = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    transfer: object = None
 
 
 def file_sha256(path) -> str:
@@ -195,6 +198,8 @@ def format_project(data: ProjectData, path, token: str | None = None) -> dict:
     document["landmarks"] = landmarks_document(data.landmarks)
     document["current_landmark"] = data.current_landmark
     document["registration"] = {"options": options_to_json(data.options)}
+    if data.transfer is not None:
+        document["transfer"] = asdict(data.transfer)
     if data.results:
         document["results"] = {"sidecar": sidecar_path(path).name, "token": token,
                                "arrays": sorted(data.results), "info": data.results_info}
@@ -325,6 +330,7 @@ def parse_project(document, path) -> ProjectData:
         warnings += option_warnings
     else:
         options = RegistrationOptions()
+    transfer = transfer_settings_from_json(document.get("transfer"), path, warnings)
     results, info = _read_sidecar(path, document.get("results"), warnings)
     clips_document = document.get("clips")
     try:
@@ -337,7 +343,31 @@ def parse_project(document, path) -> ProjectData:
         raise _fail(path, "'selection' and 'extras' must be objects")
     return ProjectData(target=target, landmarks=landmarks, current_landmark=current, options=options,
                        results=results, results_info=info, clips=clips, selection=selection, extras=extras,
-                       warnings=tuple(warnings))
+                       warnings=tuple(warnings), transfer=transfer)
+
+
+def transfer_settings_from_json(data, path, warnings: list):
+    """The project's TransferSettings (defaults when it has none); a bad or unknown entry is
+    reported in ``warnings`` and left at its default (the landmarks and the fit still load)."""
+    from faceapp.core.transfer import TransferSettings
+
+    if data is None:
+        return TransferSettings()
+    if not isinstance(data, dict):
+        raise _fail(path, "'transfer' must be an object")
+    values = {}
+    known = {f.name for f in fields(TransferSettings)}
+    for key, value in data.items():
+        if key not in known:
+            warnings.append(f"{path}: unknown transfer setting {key!r} ignored")
+            continue
+        try:
+            TransferSettings(**{key: value})
+        except ValueError as error:
+            warnings.append(f"{path}: transfer setting {key}: {error}; the default is used")
+            continue
+        values[key] = value
+    return TransferSettings(**values)
 
 
 def read_project(path) -> ProjectData:

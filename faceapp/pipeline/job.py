@@ -499,7 +499,7 @@ def _schedule(options):
 
 
 def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
-    from faceapp.pipeline.transfer import cut_target_openings, transfer_to_target
+    from faceapp.pipeline.transfer import transfer_to_opened_target
 
     template = state["template"]
     settings = job.settings
@@ -512,17 +512,14 @@ def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
         if registration is None:
             raise JobSettingsError("the transfer needs a registration")
         result = registration.result
-        cut = sides = None
-        if settings.cut_openings:
-            job.progress(0.05, "cutting fused lips and lids open")
-            opened = cut_target_openings(target, result.dense, template, face_size=result.face_size)
-            target, cut, sides = opened.mesh, opened.info, opened.sides
-            job.check()
-        job.progress(0.2, f"transferring every shape and AU ({settings.method})")
-        transfer = transfer_to_target(target, result.dense, template, face_size=result.face_size,
-                                      method=settings.method, unfold=settings.unfold,
-                                      expression_scale=settings.expression_scale,
-                                      units=settings.units, cancel=job.cancel, target_sides=sides)
+        cutting = "cutting fused lips and lids open, then " if settings.cut_openings else ""
+        job.progress(0.05, f"{cutting}transferring every shape and AU ({settings.method})")
+        transfer, opened = transfer_to_opened_target(
+            target, result.dense, template, face_size=result.face_size, cut_openings=settings.cut_openings,
+            method=settings.method, unfold=settings.unfold, expression_scale=settings.expression_scale,
+            units=settings.units, cancel=job.cancel)
+        target = opened.mesh
+        cut = opened.info if settings.cut_openings else None
     if transfer.target_deltas.shape[1] != target.n_vertices:
         raise JobSettingsError(f"the given transfer is for {transfer.target_deltas.shape[1]} target vertices, "
                                f"the target has {target.n_vertices}")

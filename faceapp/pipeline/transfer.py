@@ -648,11 +648,20 @@ class OpeningCut:
             side: the movement map must keep them there (``transfer_to_target(target_sides=)``),
             else a vertex of an upper-lip polygon that the geometry calls lower stretches it across
             the cut
+    copied_from : (c,) int  the target vertex each appended copy duplicates
     """
 
     mesh: Mesh
     info: dict
     sides: dict = field(default_factory=dict)
+    copied_from: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def vertex_source(self) -> np.ndarray:
+        """(N + c,) int: the target vertex of every vertex of the cut mesh (per-vertex values of
+        the target, e.g. its fitting errors, shown on the cut mesh are ``values[vertex_source]``)."""
+        n = self.mesh.n_vertices - len(self.copied_from)
+        return np.concatenate([np.arange(n, dtype=np.int64), np.asarray(self.copied_from, np.int64)])
 
 
 def cut_openings(target: Mesh, conformed, template, *, face_size: float, openings=None,
@@ -757,7 +766,20 @@ def cut_target_openings(target: Mesh, conformed, template, *, face_size: float, 
             used[name] = flags
         sides[f"{opening}_upper"] = np.flatnonzero(used["upper"] & ~used["lower"])
         sides[f"{opening}_lower"] = np.flatnonzero(used["lower"] & ~used["upper"])
-    return OpeningCut(cut, info, sides)
+    return OpeningCut(cut, info, sides, source)
+
+
+def transfer_to_opened_target(target: Mesh, conformed, template, *, face_size: float, cut_openings: bool,
+                              **transfer_options) -> tuple[TargetTransfer, OpeningCut]:
+    """:func:`transfer_to_target` onto ``target``, first cut open along its fused lips and lids
+    when ``cut_openings`` (:func:`cut_target_openings`; the expressions are then on the cut mesh,
+    ``OpeningCut.mesh``). Without the cut, or when nothing is fused, the OpeningCut holds the
+    target itself. ``transfer_options``: the keywords of :func:`transfer_to_target`."""
+    opened = (cut_target_openings(target, conformed, template, face_size=face_size) if cut_openings
+              else OpeningCut(target, {}))
+    transfer = transfer_to_target(opened.mesh, conformed, template, face_size=face_size,
+                                  target_sides=opened.sides or None, **transfer_options)
+    return transfer, opened
 
 
 # ---------------------------------------------------------------------------------------------

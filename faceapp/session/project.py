@@ -6,6 +6,8 @@ A :class:`Project` holds what the user works on and saves:
   mesh itself is loaded by the caller (the GUI through :mod:`faceapp.pipeline.target`);
 - the landmarks, a :class:`faceapp.session.landmarking.LandmarkEditor` (its own undo history);
 - the registration options (:class:`faceapp.core.nonrigid.RegistrationOptions`);
+- the transfer settings (:class:`faceapp.core.transfer.TransferSettings`: method, unfolding,
+  cutting fused lips and lids open);
 - the fit results (:class:`FitResults`, saved in the ``.npz`` sidecar);
 - the emotion clips with their AU curves (editable, undoable: :meth:`Project.set_curve`);
 - the view state worth restoring: selected shape/AU, current clip and frame, preview weights.
@@ -34,7 +36,7 @@ from faceapp.errors import LandmarkError, ProjectError, ProjectTargetError
 from faceapp.session.history import History
 from faceapp.session.landmarking import LandmarkEditor
 
-ASPECTS = ("target", "landmarks", "options", "results", "expressions", "clips", "selection", "path")
+ASPECTS = ("target", "landmarks", "options", "transfer", "results", "expressions", "clips", "selection", "path")
 #: the arrays of FitResults that go into the sidecar
 _RESULT_ARRAYS = ("conformed", "conformed_coarse", "template_errors", "covered", "target_errors", "target_covered")
 
@@ -90,11 +92,13 @@ class Project:
 
     def __init__(self, landmark_names, clips=None, history_limit: int = 500):
         from faceapp.core.nonrigid import RegistrationOptions
+        from faceapp.core.transfer import TransferSettings
 
         self.landmarks = LandmarkEditor(landmark_names, history_limit)
         self.path: Path | None = None
         self.target = None  # faceapp.io.project.TargetReference
         self.options = RegistrationOptions()
+        self.transfer_settings = TransferSettings()
         self.results: FitResults | None = None
         self.clips: dict[str, Clip] = dict(clips or {})
         self.current_clip: str | None = next(iter(self.clips), None)
@@ -167,6 +171,15 @@ class Project:
             return
         self.options = options
         self._touch("options")
+
+    def set_transfer_settings(self, settings) -> None:
+        """Replace the transfer settings (a TransferSettings); the expressions made with the old
+        ones are dropped (the caller transfers again)."""
+        if settings == self.transfer_settings:
+            return
+        self.transfer_settings = settings
+        self.set_expressions((), None)
+        self._touch("transfer")
 
     def set_results(self, results: FitResults | None) -> None:
         """Store a finished fit (or None to drop it); the expressions of an older fit are dropped."""
@@ -293,7 +306,8 @@ class Project:
         selection = {"shape": self.selected, "clip": self.current_clip, "frame": int(self.frame),
                      "preview": dict(self.preview)}
         return ProjectData(target=self.target, landmarks=landmarks, current_landmark=editor.current,
-                           options=self.options, results={} if self.results is None else self.results.arrays(),
+                           options=self.options, transfer=self.transfer_settings,
+                           results={} if self.results is None else self.results.arrays(),
                            results_info=info, clips=self.clips_snapshot(), selection=selection,
                            extras=dict(extras or {}))
 
@@ -341,6 +355,12 @@ class Project:
         self.landmarks.clear_history()
         self.target = data.target
         self.options = data.options
+        if data.transfer is not None:
+            self.transfer_settings = data.transfer
+        else:
+            from faceapp.core.transfer import TransferSettings
+
+            self.transfer_settings = TransferSettings()
         self.results = FitResults.from_arrays(data.results, data.results_info) if data.results else None
         self.expression_names, self.expression_deltas = (), None
         if data.clips:
