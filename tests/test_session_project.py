@@ -11,6 +11,7 @@ import pytest
 
 from faceapp.core.curves import AUCurve, Clip
 from faceapp.core.nonrigid import RegistrationOptions, ScheduleStep
+from faceapp.core.transfer import TransferSettings
 from faceapp.errors import ProjectError, ProjectTargetError
 from faceapp.io.project import (PROJECT_VERSION, orphaned_recovery_files, read_project, recovery_path, sidecar_path,
                                 target_reference)
@@ -50,6 +51,7 @@ def filled_project(target) -> Project:
     project.set_options(replace(RegistrationOptions(), dense=False, smoothness="membrane",
                                 coarse_schedule=(ScheduleStep(10, 5, 3), ScheduleStep(1, 2, 4))))
     project.set_results(results())
+    project.set_transfer_settings(TransferSettings(method="sumner", unfold=False, cut_openings=True))
     project.set_curve("smile", "AU6", AUCurve(0.2, 0.5, 1.1, 0.5, 0.2, 0.2))
     project.select("AU12")
     project.set_current_clip("brows")
@@ -79,6 +81,7 @@ def test_round_trip_keeps_everything(tmp_path, target):
     assert loaded.landmarks.confidence("chin") is None
     assert loaded.landmarks.current == project.landmarks.current == "eye_outer_L"
     assert loaded.options == project.options
+    assert loaded.transfer_settings == TransferSettings(method="sumner", unfold=False, cut_openings=True)
     for name, array in project.results.arrays().items():
         np.testing.assert_array_equal(getattr(loaded.results, name), array)
     assert loaded.results.face_size == 12.5 and loaded.results.report == project.results.report
@@ -87,6 +90,43 @@ def test_round_trip_keeps_everything(tmp_path, target):
     assert loaded.clips["brows"].fps == 30 and loaded.clips["brows"].frames == 40
     assert (loaded.selected, loaded.current_clip, loaded.frame, loaded.preview) == ("AU12", "brows", 7, {"AU12": 0.5})
     assert not loaded.landmarks.can_undo  # a loaded document starts a fresh history
+
+
+def test_transfer_settings_drop_the_expressions_and_bad_saved_ones_warn(tmp_path, target):
+    """A new transfer setting drops the expressions made with the old one (the window transfers
+    again); a file without settings (older faceapp) opens with the defaults, and a bad or unknown
+    entry opens with a warning naming it, the rest of the project intact."""
+    project = filled_project(target)
+    project.set_expressions(["AU12"], np.zeros((1, 3, 3), np.float32))
+    seen = []
+    project.changed.connect(seen.append)
+    project.set_transfer_settings(project.transfer_settings)  # unchanged: nothing happens
+    assert seen == [] and project.expression_deltas is not None
+    project.set_transfer_settings(TransferSettings(method="copy"))
+    assert project.expression_deltas is None and seen == ["expressions", "transfer"]
+    with pytest.raises(ValueError, match="unknown transfer method 'magic'"):
+        TransferSettings(method="magic")
+    with pytest.raises(ValueError, match="cut_openings must be true or false"):
+        TransferSettings(cut_openings="yes")
+
+    path = project.save(tmp_path / "job.faceapp")
+    document = json.loads(path.read_text())
+    assert document["transfer"] == {"method": "copy", "unfold": True, "cut_openings": False}
+    del document["transfer"]
+    path.write_text(json.dumps(document))
+    assert read_project(path).transfer == TransferSettings()
+    document["transfer"] = {"method": "magic", "unfold": "no", "cut_openings": True, "speed": 3}
+    path.write_text(json.dumps(document))
+    data = read_project(path)
+    assert data.transfer == TransferSettings(cut_openings=True)
+    assert len(data.warnings) == 3
+    assert any("transfer setting method: unknown transfer method 'magic'" in w for w in data.warnings)
+    assert any("unknown transfer setting 'speed'" in w for w in data.warnings)
+    assert data.landmarks.names  # the rest loads
+    document["transfer"] = ["localmap"]
+    path.write_text(json.dumps(document))
+    with pytest.raises(ProjectError, match="'transfer' must be an object"):
+        read_project(path)
 
 
 def test_project_moves_with_its_target(tmp_path, target):
