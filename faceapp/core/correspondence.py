@@ -258,7 +258,7 @@ class SurfaceIndex:
         return np.linalg.norm(offset, axis=1) > CLOUD_BOUNDARY_OFFSET * np.where(spread > 0, spread, np.inf)
 
     # ------------------------------------------------------------------ queries
-    def closest(self, points, search_radius: float | None = None) -> SurfaceMatches:
+    def closest(self, points, search_radius: float | None = None, candidates: int | None = None) -> SurfaceMatches:
         """The closest target point of every query point.
 
         points        : (m, 3) float
@@ -266,6 +266,10 @@ class SurfaceIndex:
                         close gets distance inf (its other fields are placeholders). A caller
                         that rejects matches beyond some distance passes a radius a little
                         larger than it: far points then cost little to query
+        candidates    : at most this many nearest samples' triangles (default: the index's); fewer
+                        are faster and may miss the closest triangle by a fraction of a target
+                        triangle (k=4 instead of 8 on a 20k-vertex remesh: 4% of queries, by up to
+                        0.1% of face size), which a coarse template's fit does not feel
         """
         q = np.ascontiguousarray(as_finite_points(points, "query points"), dtype=np.float64)
         bound = None if search_radius is None or not np.isfinite(search_radius) else float(search_radius)
@@ -279,7 +283,7 @@ class SurfaceIndex:
                 face_normals=self.vertex_normals[index], triangles=np.full(len(q), -1, np.int64),
                 barycentric=np.zeros((len(q), 3)), distances=np.asarray(distance, dtype=np.float64),
                 on_boundary=self.boundary_vertex[index], unoriented=self.normals_estimated)
-        k = min(self.candidates, self._tree.n)
+        k = min(self.candidates if candidates is None else max(int(candidates), 1), self.candidates, self._tree.n)
         _, sample = self._tree.query(q, k=k, distance_upper_bound=bound)
         sample = np.asarray(sample, dtype=np.int64).reshape(len(q), k)
         found = sample < self._tree.n                                   # False: no sample within the radius

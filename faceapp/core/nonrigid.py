@@ -56,6 +56,12 @@ COARSE_EXTENTS = ("head", "face")
 #: closest-point queries look this many times the match distance limit far (farther matches are
 #: rejected anyway; a head template's scalp over a bust's headdress then costs little to query)
 SEARCH_RADIUS = 2.0
+#: the coarse stage's closest-point queries project onto the triangles of this many nearest surface
+#: samples (the index's default is 8 on sparsely sampled meshes): its template's edges are many
+#: target triangles long, so a match off by part of one does not matter. Measured
+#: (benchmarks/registration.py): correspondence p95 the same in every group (meshes 1.04, clouds
+#: 1.17, stretched 1.30), the whole registration 11-13% faster on the 5k and 20k remeshes
+COARSE_CANDIDATES = 4
 SMOOTHNESS_TERMS = ("bending", "gradient", "membrane", "edge_length", "none")
 TRIANGLE_PAIRS = ("edge", "vertex")
 STAGES = ("rigid", "affine", "coarse", "dense")
@@ -866,6 +872,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
     landmark_gram = fit.landmarks_gram
     landmark_corners = fit.triangles[np.asarray(fit.level.landmark_triangles, dtype=np.int64)]
     keep = None
+    candidates = COARSE_CANDIDATES if stage == "coarse" else None
     for step_index, step in enumerate(schedule):
         b = step.stiffness
         c = step.landmark_weight
@@ -878,7 +885,7 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
         base = (b * fit.smooth + c * landmark_gram + m * fit.membrane).tocsr()
         for _ in range(step.max_iterations):
             normals = vertex_normals(x, fit.triangles)
-            matches = index.closest(x, search_radius=SEARCH_RADIUS * max_distance)
+            matches = index.closest(x, search_radius=SEARCH_RADIUS * max_distance, candidates=candidates)
             keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
             if options.curvature_filter and target_curvature is not None:
                 keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
