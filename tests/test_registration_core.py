@@ -90,6 +90,34 @@ def test_point_cloud_index_estimates_normals_and_boundary():
     assert not far.any()
 
 
+def test_smallest_eigenvectors_agree_with_eigh_and_fall_back_where_ill_defined():
+    """The closed-form normals of point neighbourhoods: eigh's eigenvector (up to sign) on flat
+    patches in any orientation, and an exact eigenvector of the smallest eigenvalue on lines,
+    isotropic blobs, a single repeated point and tiny or huge units."""
+    from faceapp.core.geometry import smallest_eigenvectors
+
+    rng = np.random.default_rng(7)
+    rotations = np.linalg.qr(rng.normal(size=(400, 3, 3)))[0]
+    patches = (rng.normal(size=(400, 16, 3)) * [1.0, 0.7, 0.02]) @ rotations
+    lines = (rng.normal(size=(20, 16, 3)) * [1.0, 1e-9, 1e-9]) @ rotations[:20]
+    blobs = rng.normal(size=(20, 16, 3))
+    repeated = np.zeros((5, 16, 3)) + rng.normal(size=(5, 1, 3))
+    points = np.concatenate([patches, lines, blobs, repeated])
+    points = np.concatenate([points, points * 1e-4, points * 1e4])
+    centred = points - points.mean(axis=1, keepdims=True)
+    covariance = np.einsum("mki,mkj->mij", centred, centred)
+    vectors = smallest_eigenvectors(covariance)
+    values, reference = np.linalg.eigh(covariance)
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-12)
+    flat = np.zeros(len(points) // 3, bool)
+    flat[:400] = True
+    flat = np.tile(flat, 3)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", vectors[flat], reference[flat, :, 0])), 1.0, atol=1e-9)
+    scale = np.maximum(np.abs(values).max(axis=1), 1e-300)
+    residual = np.linalg.norm(np.einsum("mij,mj->mi", covariance, vectors) - values[:, :1] * vectors, axis=1)
+    assert (residual <= 1e-9 * scale).all()
+
+
 # ---------------------------------------------------------------------- metrics
 def test_face_size_and_summaries():
     lm = np.array([[0, 0, 0], [3, 4, 0], [1, 1, 12.0]])

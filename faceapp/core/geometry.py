@@ -69,16 +69,56 @@ def point_cloud_normals(points, neighbours: int = 16, neighbour_index=None) -> F
     if neighbour_index is None:
         _, neighbour_index = kd_tree(p).query(p, k=k)
     index = np.asarray(neighbour_index, dtype=np.int64).reshape(len(p), -1)[:, :k]
-    local = p[index] - p[index].mean(axis=1, keepdims=True)                 # (m, k, 3)
+    local = p[index]                                                         # (m, k, 3)
+    local -= local.mean(axis=1, keepdims=True)
     covariance = np.empty((len(p), 3, 3))
     for i in range(3):                                                       # six sums, not one einsum
         for j in range(i, 3):
             covariance[:, i, j] = covariance[:, j, i] = np.einsum("mk,mk->m", local[:, :, i], local[:, :, j])
-    _, eigenvectors = np.linalg.eigh(covariance)
-    normals = eigenvectors[:, :, 0]
+    normals = smallest_eigenvectors(covariance)
     outward = p - p.mean(axis=0)
     normals *= np.where(np.einsum("ij,ij->i", normals, outward) < 0, -1.0, 1.0)[:, None]
     return normals
+
+
+def smallest_eigenvectors(matrices) -> FloatArray:
+    """(m, 3) float: a unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix.
+
+    matrices : (m, 3, 3) float, symmetric (a point's neighbourhood covariance)
+
+    In closed form, about three times faster than ``numpy.linalg.eigh`` on many small matrices:
+    the eigenvalue by Smith's trigonometric formula (Comm. ACM 4(4), 1961), the vector as the
+    longest cross product of two rows of ``A - lambda I``. Where that is ill-defined (the two
+    smallest eigenvalues nearly equal, as on a line of points, or a zero matrix), ``eigh``'s
+    vector is used. The sign is arbitrary, as ``eigh``'s.
+    """
+    a = np.asarray(matrices, dtype=np.float64)
+    a00, a01, a02, a11, a12, a22 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2], a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = det / (2.0 * p ** 3)
+    phi = np.arccos(np.clip(np.nan_to_num(r), -1.0, 1.0)) / 3.0
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    c00, c11, c22 = a00 - smallest, a11 - smallest, a22 - smallest
+    # rows (c00, a01, a02), (a01, c11, a12), (a02, a12, c22) of A - lambda I and their cross products
+    crosses = np.stack([
+        np.stack([a01 * a12 - a02 * c11, a02 * a01 - c00 * a12, c00 * c11 - a01 * a01], axis=1),
+        np.stack([a01 * c22 - a02 * a12, a02 * a02 - c00 * c22, c00 * a12 - a01 * a02], axis=1),
+        np.stack([c11 * c22 - a12 * a12, a12 * a02 - a01 * c22, a01 * a12 - c11 * a02], axis=1)], axis=1)
+    squared = np.einsum("mkd,mkd->mk", crosses, crosses)
+    best = np.argmax(squared, axis=1)
+    rows = np.arange(len(a))
+    length = np.sqrt(squared[rows, best])
+    vectors = crosses[rows, best] / np.where(length > 0, length, 1.0)[:, None]
+    # the cross product is reliable when it is long against the rows' own size
+    scale = np.maximum(np.abs(a).max(axis=(1, 2)) + np.abs(smallest), np.finfo(float).tiny) ** 2
+    unsure = ~(length > 1e-6 * scale) | ~np.isfinite(vectors).all(axis=1)
+    if unsure.any():
+        vectors[unsure] = np.linalg.eigh(a[unsure])[1][:, :, 0]
+    return vectors
 
 
 def unique_pairs(pairs) -> tuple[IntArray, IntArray, IntArray]:
