@@ -175,9 +175,13 @@ class ExpressionPanel(QWidget):
             self.cut_check.setChecked(settings.cut_openings)
         finally:
             self._updating = False
-        usable = self.window.template is not None and self.project.results is not None
+        window = self.window
+        usable = window.template is not None and self.project.results is not None
         for widget in (self.method_combo, self.unfold_check, self.cut_check):
             widget.setEnabled(usable)
+        if window.target is not None and window.target.mesh.is_points:
+            self.cut_check.setEnabled(False)   # a point cloud has no surface to cut
+            self.cut_check.setToolTip("A point cloud has no lips or eyelids joined by a surface: nothing to cut.")
 
     def _on_settings(self, *_args) -> None:
         if self._updating:
@@ -205,7 +209,8 @@ class ExpressionPanel(QWidget):
         if transfer is None:
             return []
         notes = [transfer.folds_summary()]
-        if self.project.transfer_settings.cut_openings and window.opened is not None:
+        if self.project.transfer_settings.cut_openings and window.opened is not None and \
+                not window.opened.mesh.is_points:
             notes.append(cut_note(window.opened.info) or "No closed lips or eyelids found to cut: they are open.")
         notes.append(fused_note(transfer.fused_opening_names))
         return [note for note in notes if note]
