@@ -307,6 +307,18 @@ def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_d
         close_window(win)
 
 
+def export_through_dialog(win, formats, folder, timeout: float = 300):
+    """Export ``formats`` into ``folder`` with the Export dialog, as the user would; the dialog
+    (still open) after it finished without an error."""
+    dialog = win.open_export_dialog()
+    dialog.set_formats(formats)
+    dialog.folder_edit.setText(str(folder))
+    assert dialog.start()
+    wait_until(lambda: not dialog.running, timeout=timeout)
+    assert dialog.error is None, dialog.error
+    return dialog
+
+
 def _lip_gap(win, weight: float) -> float:
     """Median distance between the cut mouth's copied vertices and the vertices they copy, with
     AU27 (jawOpen) at ``weight`` in the preview (0 at neutral: the two rims lie on each other)."""
@@ -368,12 +380,7 @@ def test_a_scans_closed_mouth_is_cut_open_in_the_expressions_step(qtbot, tmp_pat
 
         # the shapes export writes the cut mesh
         win.select_step("export")
-        dialog = win.open_export_dialog()
-        dialog.set_formats(["shapes"])
-        dialog.folder_edit.setText(str(tmp_path / "cut"))
-        assert dialog.start()
-        wait_until(lambda: not dialog.running, timeout=300)
-        assert dialog.error is None, dialog.error
+        dialog = export_through_dialog(win, ["shapes"], tmp_path / "cut")
         jaw = load_mesh(tmp_path / "cut" / "shapes" / "jawOpen.ply").mesh
         assert jaw.n_vertices == cut.n_vertices
         report = json.loads((tmp_path / "cut" / "report.json").read_text())
@@ -710,12 +717,7 @@ def test_project_round_trip_keeps_the_fit_and_the_curves(fitted, qtbot, tmp_path
         np.testing.assert_allclose(other.project.expression_deltas, win.project.expression_deltas, atol=1e-5)
         assert other.step_blocker("export") is None
         # the reopened fit exports as the job's given registration
-        dialog = other.open_export_dialog()
-        dialog.set_formats(["curves"])
-        dialog.folder_edit.setText(str(tmp_path / "reopened"))
-        assert dialog.start()
-        wait_until(lambda: not dialog.running, timeout=120)
-        assert dialog.error is None, dialog.error
+        dialog = export_through_dialog(other, ["curves"], tmp_path / "reopened")
         assert (tmp_path / "reopened" / "registration" / "conformed.ply").is_file()
         assert (tmp_path / "reopened" / "curves" / "curves.json").is_file()
         dialog.close()

@@ -11,7 +11,7 @@ import pytest
 
 from faceapp.core.curves import AUCurve, Clip
 from faceapp.core.nonrigid import RegistrationOptions, ScheduleStep
-from faceapp.core.transfer import TransferSettings
+from faceapp.core.transfer_settings import TransferSettings
 from faceapp.errors import ProjectError, ProjectTargetError
 from faceapp.io.project import (PROJECT_VERSION, orphaned_recovery_files, read_project, recovery_path, sidecar_path,
                                 target_reference)

@@ -249,7 +249,7 @@ def test_run_command_offers_the_transfer_methods():
     from faceapp.pipeline import job
     from faceapp.pipeline import transfer as pipeline_transfer
 
-    assert run.METHODS == transfer.METHODS and run.DEFAULT_METHOD == transfer.DEFAULT_METHOD
+    assert run.METHODS == transfer.METHODS and run.DEFAULT_METHOD in transfer.METHODS
     assert run.EXPORTS == job.EXPORTS
     assert run.EXPRESSION_SCALES == pipeline_transfer.EXPRESSION_SCALES
 

@@ -59,32 +59,11 @@ import scipy.sparse as sp
 from faceapp.core.geometry import triangle_edges
 from faceapp.core.rigid import Similarity, affine_from_points, similarity_from_points
 from faceapp.core.sparse_factor import SparseFactor
+# the method names (and the user's settings) live in a module without scipy: the GUI and the
+# project file read them at start-up
+from faceapp.core.transfer_settings import METHODS
 from faceapp.core.types import FloatArray, IntArray, as_finite_points, as_triangles
 
-METHODS = ("copy", "paper", "localmap", "sumner")
-DEFAULT_METHOD = "localmap"
-
-
-@dataclass(frozen=True)
-class TransferSettings:
-    """The user's choices for putting the expressions on one target (the GUI's, saved in its project).
-
-    method       : a :data:`METHODS` name
-    unfold       : open the folds the transfer and the mapping add (docs/adr/0010-unfolding-shapes.md)
-    cut_openings : cut the target's fused lips and lids open first (scans), so the shapes that
-                   open the mouth or the eyes open them
-    """
-
-    method: str = DEFAULT_METHOD
-    unfold: bool = True
-    cut_openings: bool = False
-
-    def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"unknown transfer method {self.method!r}: choose one of {', '.join(METHODS)}")
-        for name in ("unfold", "cut_openings"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 RIM_ANCHORS = ("copy", "still")
 LOCALMAP_PRIORS = ("affine", "similarity")
 

@@ -48,7 +48,7 @@ def export_job(target, landmarks, registration, transfer, template, clips, out_d
     progress : ``progress(fraction, message)``; cancel : ``cancel() -> bool``
     transfer_settings : the TransferSettings the transfer was made with (recorded in the report)
     """
-    from faceapp.core.transfer import TransferSettings
+    from faceapp.core.transfer_settings import TransferSettings
     from faceapp.pipeline.job import JobSettings, run_job
 
     chosen = transfer_settings or TransferSettings()

@@ -29,7 +29,7 @@ def transfer_job(mesh, conformed, template, face_size: float, settings=None):
     """Transfer every source shape and AU onto ``mesh`` with ``settings`` (a TransferSettings;
     None: the defaults), cutting its fused lips and lids open first when they say so (a
     worker-thread job); returns (TargetTransfer, OpeningCut: the mesh the expressions are on)."""
-    from faceapp.core.transfer import TransferSettings
+    from faceapp.core.transfer_settings import TransferSettings
     from faceapp.pipeline.transfer import transfer_to_opened_target
 
     settings = settings or TransferSettings()
@@ -135,7 +135,7 @@ class ExpressionPanel(QWidget):
 
     def _build_settings(self) -> QVBoxLayout:
         """The transfer settings (the project's TransferSettings): method, unfolding, cutting."""
-        from faceapp.core.transfer import METHODS
+        from faceapp.core.transfer_settings import METHODS
 
         box = QVBoxLayout()
         row = QHBoxLayout()
@@ -186,7 +186,7 @@ class ExpressionPanel(QWidget):
     def _on_settings(self, *_args) -> None:
         if self._updating:
             return
-        from faceapp.core.transfer import TransferSettings
+        from faceapp.core.transfer_settings import TransferSettings
 
         self.project.set_transfer_settings(TransferSettings(
             method=self.method_combo.currentData(), unfold=self.unfold_check.isChecked(),

@@ -349,7 +349,7 @@ def parse_project(document, path) -> ProjectData:
 def transfer_settings_from_json(data, path, warnings: list):
     """The project's TransferSettings (defaults when it has none); a bad or unknown entry is
     reported in ``warnings`` and left at its default (the landmarks and the fit still load)."""
-    from faceapp.core.transfer import TransferSettings
+    from faceapp.core.transfer_settings import TransferSettings
 
     if data is None:
         return TransferSettings()

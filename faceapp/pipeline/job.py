@@ -104,7 +104,7 @@ class JobSettings:
     video_size: tuple[int, int] = (720, 720)
 
     def __post_init__(self):
-        from faceapp.core.transfer import DEFAULT_METHOD, METHODS
+        from faceapp.core.transfer_settings import DEFAULT_METHOD, METHODS
         from faceapp.pipeline.transfer import EXPRESSION_SCALES, unit_length
 
         exports = self.exports.split(",") if isinstance(self.exports, str) else list(self.exports)

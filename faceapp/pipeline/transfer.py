@@ -244,7 +244,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     target_sides : lip/lid sides known from a cut (:class:`OpeningCut` ``sides``)
     """
     from faceapp.core.mapping import mesh_movement_map
-    from faceapp.core.transfer import DEFAULT_METHOD, prepare_transfer
+    from faceapp.core.transfer import prepare_transfer
+    from faceapp.core.transfer_settings import DEFAULT_METHOD
 
     method = method or DEFAULT_METHOD
     factor = expression_scale_factor(expression_scale, units, template)

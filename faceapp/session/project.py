@@ -92,7 +92,7 @@ class Project:
 
     def __init__(self, landmark_names, clips=None, history_limit: int = 500):
         from faceapp.core.nonrigid import RegistrationOptions
-        from faceapp.core.transfer import TransferSettings
+        from faceapp.core.transfer_settings import TransferSettings
 
         self.landmarks = LandmarkEditor(landmark_names, history_limit)
         self.path: Path | None = None
@@ -358,7 +358,7 @@ class Project:
         if data.transfer is not None:
             self.transfer_settings = data.transfer
         else:
-            from faceapp.core.transfer import TransferSettings
+            from faceapp.core.transfer_settings import TransferSettings
 
             self.transfer_settings = TransferSettings()
         self.results = FitResults.from_arrays(data.results, data.results_info) if data.results else None

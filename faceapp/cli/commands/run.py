@@ -21,11 +21,11 @@ NAME = "run"
 HELP = "register, transfer every shape and AU, map them onto the target and export (shapes, glb, ...)"
 ORDER = 50
 
-#: faceapp.pipeline.job.EXPORTS, faceapp.core.transfer.METHODS/DEFAULT_METHOD and the expression
-#: scales, repeated so that ``faceapp --help`` imports no numpy (tests check they agree)
+from faceapp.core.transfer_settings import DEFAULT_METHOD, METHODS  # noqa: E402 (no numpy in it)
+
+#: faceapp.pipeline.job.EXPORTS and the expression scales, repeated so that ``faceapp --help``
+#: imports no numpy (tests check they agree)
 EXPORTS = ("shapes", "glb", "frames", "video", "curves")
-METHODS = ("copy", "paper", "localmap", "sumner")
-DEFAULT_METHOD = "localmap"
 EXPRESSION_SCALES = ("face", "absolute")
 
 
