@@ -108,13 +108,11 @@ def surface_samples(vertices, triangles, count: int = DEFAULT_SAMPLES) -> tuple[
     return np.concatenate(points), np.concatenate(ids)
 
 
-def closest_barycentric(a, ab, ac, points, gram=None) -> FloatArray:
+def closest_barycentric(a, ab, ac, points) -> FloatArray:
     """(m, 3) float: barycentric coordinates of the closest point of each triangle to its point.
 
     a, ab, ac : (m, 3) float  a corner of each triangle and its two edges from it (b - a, c - a)
     points    : (m, 3) float  one query point per triangle
-    gram      : (m, 3) float  ``ab.ab, ab.ac, ac.ac`` of each triangle when the caller keeps them
-                (a surface index does), else computed here
 
     Ericson's region tests (Real-Time Collision Detection, 5.1.5), vectorised: a vertex, an edge
     or the interior. A degenerate triangle (a segment or a point) gets its closest corner or edge
@@ -122,11 +120,10 @@ def closest_barycentric(a, ab, ac, points, gram=None) -> FloatArray:
     """
     ap = points - a
     d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    if gram is None:
-        gram = triangle_gram(ab, ac)
-    # Ericson's d3..d6 are the same dot products from the corners b and c (bp = ap - ab, cp = ap - ac)
-    d3, d4 = d1 - gram[:, 0], d2 - gram[:, 1]
-    d5, d6 = d1 - gram[:, 1], d2 - gram[:, 2]
+    bp = ap - ab
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = ap - ac
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
     va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
     with np.errstate(divide="ignore", invalid="ignore"):
         total = va + vb + vc
@@ -151,12 +148,6 @@ def closest_barycentric(a, ab, ac, points, gram=None) -> FloatArray:
         nearest = np.argmin(np.linalg.norm(corners - points[bad][:, None], axis=2), axis=1)
         bary[bad] = np.eye(3)[nearest]
     return bary
-
-
-def triangle_gram(ab, ac) -> FloatArray:
-    """(m, 3) float: ``ab.ab, ab.ac, ac.ac`` of triangles given by two edges ``ab``, ``ac`` (m, 3)."""
-    return np.stack([np.einsum("ij,ij->i", ab, ab), np.einsum("ij,ij->i", ab, ac),
-                     np.einsum("ij,ij->i", ac, ac)], axis=1)
 
 
 class SurfaceIndex:
@@ -208,10 +199,9 @@ class SurfaceIndex:
             points, self._sample_triangle = surface_samples(self.vertices, f, samples)
             self._tree = kd_tree(points)
             corners = self.vertices[f]
-            ab, ac = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-            # one row per triangle: a corner, its two edges and their dot products (one gather per query)
+            # one row per triangle: a corner and its two edges (one gather per query)
             self._corner_and_edges = np.ascontiguousarray(np.concatenate(
-                [corners[:, 0], ab, ac, triangle_gram(ab, ac)], axis=1))
+                [corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=1))
             if self.candidates is None:
                 self.candidates = DENSE_CANDIDATES if len(points) < 4 * len(f) else SPARSE_CANDIDATES
         self.candidates = int(self.candidates or 1)
@@ -309,7 +299,7 @@ class SurfaceIndex:
         pair_triangle = candidate[row, column]
         gathered = self._corner_and_edges[pair_triangle]
         a, ab, ac = gathered[:, 0:3], gathered[:, 3:6], gathered[:, 6:9]
-        pair_bary = closest_barycentric(a, ab, ac, q[row], gram=gathered[:, 9:12])
+        pair_bary = closest_barycentric(a, ab, ac, q[row])
         pair_points = a + pair_bary[:, 1:2] * ab + pair_bary[:, 2:3] * ac
         squared = np.full(candidate.shape, np.inf)
         squared[row, column] = np.einsum("ij,ij->i", pair_points - q[row], pair_points - q[row])
