@@ -324,8 +324,11 @@ def _lip_gap(win, weight: float) -> float:
     AU27 (jawOpen) at ``weight`` in the preview (0 at neutral: the two rims lie on each other)."""
     opened = win.opened
     n = win.target.mesh.n_vertices
+    lower = opened.sides["mouth_lower"]
+    copies = lower[lower >= n]                        # the lower lip's copies of the lip-line vertices
+    assert len(copies) == opened.info["mouth"]["cut_vertices"]
     frame = win.animator.preview_frame({"AU27": weight})  # mouth stretch: jawOpen
-    return float(np.median(np.linalg.norm(frame[n:] - frame[opened.copied_from], axis=1)))
+    return float(np.median(np.linalg.norm(frame[copies] - frame[opened.vertex_source[copies]], axis=1)))
 
 
 @pytest.mark.slow
@@ -367,7 +370,7 @@ def test_a_scans_closed_mouth_is_cut_open_in_the_expressions_step(qtbot, tmp_pat
         np.testing.assert_array_equal(cut.vertices[:n], win.target.mesh.vertices)
         face_size = win.project.results.face_size
         assert _lip_gap(win, 0.0) == 0.0
-        assert _lip_gap(win, 1.0) > 0.02 * face_size, "jawOpen should open the cut mouth"
+        assert _lip_gap(win, 1.0) > 0.05 * face_size, "jawOpen should open the cut mouth"
         # the uncut transfer could only stretch the lips: upper and lower rim moved together
         assert float(np.median(np.linalg.norm(stretched[win.opened.copied_from], axis=1))) > 0
         panel.set_weight("AU27", 1.0)
