@@ -534,7 +534,7 @@ class MainWindow(QMainWindow):
 
         return None if self.target is None else replace(self.target, mesh=self.expression_mesh)
 
-    def on_shown_mesh(self, values: np.ndarray) -> np.ndarray:
+    def values_on_shown_mesh(self, values: np.ndarray) -> np.ndarray:
         """Per-vertex values of the loaded target (N,) for the shown mesh: a cut mesh's copies
         take the value of the vertex they copy."""
         if self.opened is not None and len(values) != self.opened.mesh.n_vertices:

@@ -178,7 +178,7 @@ class MapsPanel(QWidget):
         results, template, window = self.project.results, self.window.template, self.window
         if key == "fit_target":
             values = np.where(results.target_covered, results.target_errors, np.nan)
-            return window.on_shown_mesh(values), results.face_size, "target to template distance"
+            return window.values_on_shown_mesh(values), results.face_size, "target to template distance"
         if key == "fit_template":
             values = np.where(results.covered, results.template_errors, np.nan)
             return values, results.face_size, "template to target distance"
