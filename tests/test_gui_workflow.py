@@ -384,6 +384,7 @@ def test_a_scans_closed_mouth_is_cut_open_in_the_expressions_step(qtbot, tmp_pat
         # the shapes export writes the cut mesh
         win.select_step("export")
         dialog = export_through_dialog(win, ["shapes"], tmp_path / "cut")
+        assert f"have {cut.n_vertices:,} vertices, the target's {n:,} first" in dialog.mesh_note.text()
         jaw = load_mesh(tmp_path / "cut" / "shapes" / "jawOpen.ply").mesh
         assert jaw.n_vertices == cut.n_vertices
         report = json.loads((tmp_path / "cut" / "report.json").read_text())
@@ -637,6 +638,7 @@ def test_export_a_glb_through_the_dialog_matches_the_cli_path(fitted, tmp_path):
     win.select_step("export")
     assert win.export_button.isEnabled()
     dialog = win.open_export_dialog()
+    assert dialog.mesh_note.text() == ""  # the target itself, not cut: nothing to say
     dialog.set_formats(["glb", "curves"])
     dialog.folder_edit.setText(str(tmp_path / "gui"))
     assert dialog.start()

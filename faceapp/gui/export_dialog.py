@@ -61,6 +61,17 @@ def export_job(target, landmarks, registration, transfer, template, clips, out_d
     return result.files
 
 
+def cut_mesh_note(window) -> str:
+    """What the exports write when the expressions are on the target cut open, or ""."""
+    target, mesh = window.target, window.expression_mesh
+    if target is None or mesh is None or mesh.n_vertices == target.mesh.n_vertices:
+        return ""
+    added = mesh.n_vertices - target.mesh.n_vertices
+    return (f"The target is cut open along its closed lips and eyelids (Expressions step): the meshes "
+            f"written have {mesh.n_vertices:,} vertices, the target's {target.mesh.n_vertices:,} first, in "
+            f"their order, then {added:,} copies along the cut.")
+
+
 class ExportDialog(QDialog):
     """Formats, clips and folder; Export runs in the background (see the module docstring)."""
 
@@ -86,6 +97,11 @@ class ExportDialog(QDialog):
             self.format_checks[key] = check
             box_layout.addWidget(check)
         layout.addWidget(box)
+        self.mesh_note = QLabel(cut_mesh_note(window))
+        self.mesh_note.setObjectName("export-mesh-note")
+        self.mesh_note.setWordWrap(True)
+        self.mesh_note.setVisible(bool(self.mesh_note.text()))
+        layout.addWidget(self.mesh_note)
         self.clip_list = QListWidget()
         self.clip_list.setObjectName("export-clips")
         self.clip_list.setMaximumHeight(130)
