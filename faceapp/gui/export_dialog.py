@@ -18,6 +18,7 @@ from PySide6.QtWidgets import (QCheckBox, QDialog, QFileDialog, QFormLayout, QGr
                                QLineEdit, QListWidget, QListWidgetItem, QMessageBox, QProgressBar, QPushButton,
                                QVBoxLayout)
 
+from faceapp.core.transfer_settings import TransferSettings
 from faceapp.gui.workers import ProgressRelay, error_text, start_worker
 
 FORMATS = (("glb", "glTF binary (.glb): morph targets and one animation per clip"),
@@ -48,7 +49,6 @@ def export_job(target, landmarks, registration, transfer, template, clips, out_d
     progress : ``progress(fraction, message)``; cancel : ``cancel() -> bool``
     transfer_settings : the TransferSettings the transfer was made with (recorded in the report)
     """
-    from faceapp.core.transfer_settings import TransferSettings
     from faceapp.pipeline.job import JobSettings, run_job
 
     chosen = transfer_settings or TransferSettings()

@@ -7,7 +7,7 @@ number, name, side); moving a slider sets the project's preview weight and the w
 ``neutral + sum_k w_k D_k`` on the target at once (:class:`faceapp.gui.timeline.Animator`).
 Selecting a row selects that AU for the deviation colour map.
 
-Above the table, the project's transfer settings (:class:`faceapp.core.transfer.TransferSettings`,
+Above the table, the project's transfer settings (:class:`faceapp.core.transfer_settings.TransferSettings`,
 saved with it): the method, the unfolding, and cutting a scan's fused lips and eyelids open
 (:func:`faceapp.pipeline.transfer.transfer_to_opened_target`). Changing one transfers again; with
 the cut, the expressions, the viewport and the exports are on the cut mesh (more vertices: the
@@ -21,6 +21,8 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QComboBox, QHBoxLayout, QHeaderView, QLabel,
                                QPushButton, QSlider, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
 
+from faceapp.core.transfer_settings import METHODS, TransferSettings  # no scipy: cheap at start-up
+
 SLIDER_STEPS = 100
 SIDE_NAMES = {"L": "left", "R": "right", "both": "both"}
 
@@ -29,7 +31,6 @@ def transfer_job(mesh, conformed, template, face_size: float, settings=None):
     """Transfer every source shape and AU onto ``mesh`` with ``settings`` (a TransferSettings;
     None: the defaults), cutting its fused lips and lids open first when they say so (a
     worker-thread job); returns (TargetTransfer, OpeningCut: the mesh the expressions are on)."""
-    from faceapp.core.transfer_settings import TransferSettings
     from faceapp.pipeline.transfer import transfer_to_opened_target
 
     settings = settings or TransferSettings()
@@ -135,8 +136,6 @@ class ExpressionPanel(QWidget):
 
     def _build_settings(self) -> QVBoxLayout:
         """The transfer settings (the project's TransferSettings): method, unfolding, cutting."""
-        from faceapp.core.transfer_settings import METHODS
-
         box = QVBoxLayout()
         row = QHBoxLayout()
         row.addWidget(QLabel("Method"))
@@ -186,8 +185,6 @@ class ExpressionPanel(QWidget):
     def _on_settings(self, *_args) -> None:
         if self._updating:
             return
-        from faceapp.core.transfer_settings import TransferSettings
-
         self.project.set_transfer_settings(TransferSettings(
             method=self.method_combo.currentData(), unfold=self.unfold_check.isChecked(),
             cut_openings=self.cut_check.isChecked()))

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from faceapp.core.landmarks import LandmarkSet
+from faceapp.core.transfer_settings import TransferSettings
 from faceapp.errors import EmotionSetError, LandmarkError, ProjectError
 from faceapp.io.json_files import read_json_document
 
@@ -87,7 +88,7 @@ class ProjectData:
     landmarks        : LandmarkSet (placed ones only; confidence of proposed ones)
     current_landmark : the landmark to place next, or None
     options          : faceapp.core.nonrigid.RegistrationOptions
-    transfer         : faceapp.core.transfer.TransferSettings (the defaults in files without one)
+    transfer         : faceapp.core.transfer_settings.TransferSettings (the defaults in files without one)
     results          : {name: array} numeric results ({} when none)
     results_info     : JSON-ready facts about the results (face size, report...)
     clips            : {name: faceapp.core.curves.Clip} the clips being edited ({} for the presets)
@@ -349,8 +350,6 @@ def parse_project(document, path) -> ProjectData:
 def transfer_settings_from_json(data, path, warnings: list):
     """The project's TransferSettings (defaults when it has none); a bad or unknown entry is
     reported in ``warnings`` and left at its default (the landmarks and the fit still load)."""
-    from faceapp.core.transfer_settings import TransferSettings
-
     if data is None:
         return TransferSettings()
     if not isinstance(data, dict):

@@ -6,7 +6,7 @@ A :class:`Project` holds what the user works on and saves:
   mesh itself is loaded by the caller (the GUI through :mod:`faceapp.pipeline.target`);
 - the landmarks, a :class:`faceapp.session.landmarking.LandmarkEditor` (its own undo history);
 - the registration options (:class:`faceapp.core.nonrigid.RegistrationOptions`);
-- the transfer settings (:class:`faceapp.core.transfer.TransferSettings`: method, unfolding,
+- the transfer settings (:class:`faceapp.core.transfer_settings.TransferSettings`: method, unfolding,
   cutting fused lips and lids open);
 - the fit results (:class:`FitResults`, saved in the ``.npz`` sidecar);
 - the emotion clips with their AU curves (editable, undoable: :meth:`Project.set_curve`);
@@ -32,6 +32,7 @@ import numpy as np
 from psygnal import Signal
 
 from faceapp.core.curves import Clip, Curve
+from faceapp.core.transfer_settings import TransferSettings
 from faceapp.errors import LandmarkError, ProjectError, ProjectTargetError
 from faceapp.session.history import History
 from faceapp.session.landmarking import LandmarkEditor
@@ -92,7 +93,6 @@ class Project:
 
     def __init__(self, landmark_names, clips=None, history_limit: int = 500):
         from faceapp.core.nonrigid import RegistrationOptions
-        from faceapp.core.transfer_settings import TransferSettings
 
         self.landmarks = LandmarkEditor(landmark_names, history_limit)
         self.path: Path | None = None
@@ -355,12 +355,7 @@ class Project:
         self.landmarks.clear_history()
         self.target = data.target
         self.options = data.options
-        if data.transfer is not None:
-            self.transfer_settings = data.transfer
-        else:
-            from faceapp.core.transfer_settings import TransferSettings
-
-            self.transfer_settings = TransferSettings()
+        self.transfer_settings = data.transfer if data.transfer is not None else TransferSettings()
         self.results = FitResults.from_arrays(data.results, data.results_info) if data.results else None
         self.expression_names, self.expression_deltas = (), None
         if data.clips:
