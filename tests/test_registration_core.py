@@ -118,6 +118,26 @@ def test_smallest_eigenvectors_agree_with_eigh_and_fall_back_where_ill_defined()
     assert (residual <= 1e-9 * scale).all()
 
 
+def test_vertex_normals_of_a_moving_mesh_are_the_plain_function_s_numbers(template):
+    """VertexNormals (the registration's per-iteration normals) gives vertex_normals' values bit
+    for bit, with unused vertices and a degenerate triangle zero rather than NaN."""
+    from faceapp.core.geometry import VertexNormals, vertex_normals
+
+    rng = np.random.default_rng(3)
+    triangles = np.vstack([np.asarray(template.coarse.triangles), [[0, 0, 1]]])    # one degenerate
+    n = len(template.coarse.neutral) + 1                                              # one vertex unused
+    normals_of = VertexNormals(triangles, n)
+    for _ in range(3):
+        vertices = np.vstack([template.coarse.neutral, [[9.0, 9.0, 9.0]]]) * rng.uniform(0.01, 100)
+        vertices = vertices + rng.normal(scale=1e-3, size=vertices.shape)
+        normals = normals_of(vertices)
+        assert np.array_equal(normals, vertex_normals(vertices, triangles))
+        assert np.isfinite(normals).all() and not normals[-1].any()
+        np.testing.assert_allclose(np.linalg.norm(normals[:-1], axis=1), 1.0, atol=1e-12)
+    with pytest.raises(ValueError):
+        VertexNormals(triangles, n - 2)
+
+
 # ---------------------------------------------------------------------- metrics
 def test_face_size_and_summaries():
     lm = np.array([[0, 0, 0], [3, 4, 0], [1, 1, 12.0]])

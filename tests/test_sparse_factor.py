@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
-from faceapp.core.sparse_factor import RefactorableFactor, SparseFactor
+from faceapp.core.sparse_factor import DiagonalShift, RefactorableFactor, SparseFactor
 
 
 def _spd(n: int, seed: int, extra_pairs: int = 0) -> sp.csr_matrix:
@@ -46,3 +46,30 @@ def test_refactor_keeps_the_ordering_for_the_same_pattern_only():
     other = factor.refactor(other_matrix)
     assert other is not factor
     np.testing.assert_allclose(other_matrix @ other.solve(rhs), rhs, atol=1e-10)
+
+
+
+@pytest.mark.parametrize("diagonal_stored", [True, False])
+def test_a_diagonal_shift_is_the_sum_with_the_diagonal_and_refactors_in_place(diagonal_stored):
+    """DiagonalShift.upper(d) is the upper triangle of base + diag(d), value for value, also when
+    base stores no entry for part of its diagonal; the factor refactors in place from it."""
+    base = _spd(150, 5, extra_pairs=40)
+    if not diagonal_stored:
+        base = base.tolil()
+        base[7, 7] = 0.0
+        base = base.tocsr()
+        base.eliminate_zeros()
+    shift = DiagonalShift(base)
+    rng = np.random.default_rng(6)
+    rhs = rng.normal(size=(150, 3))
+    factor = None
+    for _ in range(3):
+        diagonal = rng.uniform(0.5, 2.0, 150)
+        upper = shift.upper(diagonal)
+        expected = RefactorableFactor._upper(base + sp.diags(diagonal))
+        assert np.array_equal(upper.indptr, expected.indptr) and np.array_equal(upper.indices, expected.indices)
+        assert np.array_equal(upper.data, expected.data)
+        again = RefactorableFactor(upper, upper=True) if factor is None else factor.refactor(upper, upper=True)
+        assert factor is None or again is factor
+        factor = again
+        np.testing.assert_allclose((base + sp.diags(diagonal)) @ factor.solve(rhs), rhs, atol=1e-10)

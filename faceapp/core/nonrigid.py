@@ -46,10 +46,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from faceapp.core.correspondence import SurfaceIndex, compatible_matches
-from faceapp.core.geometry import triangle_edges, vertex_normals
+from faceapp.core.geometry import VertexNormals, triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
-from faceapp.core.sparse_factor import RefactorableFactor
+from faceapp.core.sparse_factor import DiagonalShift, RefactorableFactor
 from faceapp.core.types import FloatArray, as_finite_points
 
 COARSE_EXTENTS = ("head", "face")
@@ -650,6 +650,7 @@ class _LevelFit:
         self.rest = rest
         n = len(rest)
         self.n = n
+        self.vertex_normals = VertexNormals(self.triangles, n)
         g, pairs = edge_operator(self.triangles, n)
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
@@ -883,8 +884,9 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             landmark_gram = (fit.landmarks.T @ sp.diags(scale) @ fit.landmarks).tocsr()
             landmark_rhs = fit.landmarks.T @ ((scale * fit.landmark_scale)[:, None] * target_landmarks)
         base = (b * fit.smooth + c * landmark_gram + m * fit.membrane).tocsr()
+        shifted = DiagonalShift(base)
         for _ in range(step.max_iterations):
-            normals = vertex_normals(x, fit.triangles)
+            normals = fit.vertex_normals(x)
             matches = index.closest(x, search_radius=SEARCH_RADIUS * max_distance, candidates=candidates)
             keep = compatible_matches(matches, x, normals, max_distance, options.max_normal_angle)
             if options.curvature_filter and target_curvature is not None:
@@ -900,8 +902,9 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
             key = (b, c, m, step_index if release != 1.0 else 0)
             changed = (np.count_nonzero(w != factor_weights) / n) if factor_weights is not None else 1.0
             if factor is None or key != factor_key or changed > options.refactor_fraction:
-                matrix = base + sp.diags(diagonal)
-                factor = RefactorableFactor(matrix) if factor is None else factor.refactor(matrix)
+                upper = shifted.upper(diagonal)
+                factor = (RefactorableFactor(upper, upper=True) if factor is None
+                          else factor.refactor(upper, upper=True))
                 factor_key, factor_weights = key, w
                 z_new = factor.solve(rhs)
             else:                                   # one refinement step on the factor of a nearby matrix

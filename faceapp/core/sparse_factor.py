@@ -70,10 +70,11 @@ class RefactorableFactor:
     """An LDL^T factor of a sparse symmetric positive definite matrix that refactors cheaply.
 
     matrix : (n, n) sparse, symmetric positive definite (only its upper triangle is read)
+    upper  : ``matrix`` is already its upper triangle as sorted CSC (:meth:`DiagonalShift.upper`)
     """
 
-    def __init__(self, matrix):
-        upper = self._upper(matrix)
+    def __init__(self, matrix, *, upper: bool = False):
+        upper = matrix if upper else self._upper(matrix)
         self.n = _square(upper)
         self._pattern = (upper.indptr, upper.indices)
         try:
@@ -92,15 +93,16 @@ class RefactorableFactor:
         upper.sort_indices()
         return upper
 
-    def refactor(self, matrix) -> "RefactorableFactor":
+    def refactor(self, matrix, *, upper: bool = False) -> "RefactorableFactor":
         """The factor of ``matrix``: this one, updated in place when ``matrix`` has the sparsity
-        pattern it was built with (numeric factorisation only), else a new one."""
-        upper = self._upper(matrix)
+        pattern it was built with (numeric factorisation only), else a new one (``upper`` as in
+        the constructor)."""
+        upper = matrix if upper else self._upper(matrix)
         same = (self._solver is not None and upper.shape == (self.n, self.n)
                 and np.array_equal(upper.indptr, self._pattern[0])
                 and np.array_equal(upper.indices, self._pattern[1]))
         if not same:
-            return RefactorableFactor(matrix)
+            return RefactorableFactor(upper, upper=True)
         self._solver.update(upper, upper=True)
         return self
 
@@ -112,3 +114,32 @@ class RefactorableFactor:
         if b.ndim == 1:
             return self._solver.solve(b)
         return np.stack([self._solver.solve(b[:, j]) for j in range(b.shape[1])], axis=1) if b.shape[1] else b.copy()
+
+
+class DiagonalShift:
+    """``base + diag(d)`` for one sparse symmetric ``base`` and many diagonals ``d``, as the sorted
+    CSC upper triangle :class:`RefactorableFactor` reads (``upper=True``). The triangle and its
+    diagonal's slots are found once; each shift then only adds ``d`` to the diagonal's values,
+    the same numbers as ``base + scipy.sparse.diags(d)`` (the registration refactors a stiffness
+    step's matrix with new data weights up to a few times).
+
+    base : (n, n) sparse, symmetric
+    """
+
+    def __init__(self, base):
+        self._base = sp.csr_matrix(base)
+        upper = RefactorableFactor._upper(self._base)
+        n = _square(upper)
+        # a sorted upper-triangular column ends with its diagonal entry, when it is stored
+        last = upper.indptr[1:] - 1
+        stored = bool((np.diff(upper.indptr) > 0).all() and np.array_equal(upper.indices[last], np.arange(n)))
+        self._upper = upper if stored else None
+        self._diagonal_slots = last
+
+    def upper(self, diagonal) -> sp.csc_matrix:
+        """(n, n) sorted CSC: the upper triangle of ``base + diag(diagonal)`` ((n,) float)."""
+        if self._upper is None:                          # a diagonal entry missing: the plain sum
+            return RefactorableFactor._upper(self._base + sp.diags(diagonal))
+        shifted = self._upper.copy()
+        shifted.data[self._diagonal_slots] += diagonal
+        return shifted
