@@ -17,7 +17,7 @@ Prints one table. Rows:
   decimated targets and amberg's system becomes singular) and the distance threshold set to 10%
   of the face size; they take 5-60 s each, so only
   :data:`TRIMESH_CASES` (``--quick``: the first two) run, listed in the table. On these cases
-  both faceapp and trimesh run ``--repeat`` times (default 3) and every time shown is the fastest
+  both faceapp and trimesh run ``--repeat`` times (default 5) and every time shown is the fastest
   run's: this machine's speed drifts by up to 50% within minutes, and the minimum is the
   usual estimate of what the code itself costs. The speed ratio is printed below the table;
 - ``shared``: every shared target with a landmark file ``tests/data/landmarks/<folder>.json``
@@ -253,7 +253,7 @@ def main(argv=None) -> int:
     parser.add_argument("--trimesh-cases", help="comma-separated cases for nricp_amberg/nricp_sumner")
     parser.add_argument("--no-trimesh", action="store_true", help="skip trimesh's nricp_amberg/nricp_sumner")
     parser.add_argument("--no-shared", action="store_true", help="skip the shared targets")
-    parser.add_argument("--repeat", type=int, default=3,
+    parser.add_argument("--repeat", type=int, default=5,
                         help="runs of faceapp and of trimesh on the trimesh cases; times are the fastest run's")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="override a RegistrationOptions field (JSON value)")

@@ -302,7 +302,8 @@ class SurfaceIndex:
         pair_bary = closest_barycentric(a, ab, ac, q[row])
         pair_points = a + pair_bary[:, 1:2] * ab + pair_bary[:, 2:3] * ac
         squared = np.full(candidate.shape, np.inf)
-        squared[row, column] = np.einsum("ij,ij->i", pair_points - q[row], pair_points - q[row])
+        offset = pair_points - q[row]
+        squared[row, column] = np.einsum("ij,ij->i", offset, offset)
         best = np.argmin(squared, axis=1)
         rows = np.arange(len(q))
         triangle = candidate[rows, best]
