@@ -468,6 +468,9 @@ def test_fit_frames_reach_the_viewport_and_the_window_stays_responsive(fitted, s
     assert info["ticks"] >= 10, "the event loop was starved during the fit"
     np.testing.assert_allclose(win.scene.template_points(), results.conformed, rtol=0, atol=1e-9)
     assert "p95" in win.fit_panel.summary.text()
+    # walt-head is a game head with open eyes and mouth: the summary says the template's met them
+    assert results.report["registration"]["matched_openings"] == ["mouth", "eye_L", "eye_R"]
+    assert "Matched onto the target's holes: the mouth, left eye and right eye" in win.fit_panel.summary.text()
     assert win.step_blocker("expressions") is None and win.step_blocker("export") is None
     shot(win, "fit", shots)
 

@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from faceapp.core import metrics
-from faceapp.core.correspondence import SurfaceIndex, closest_barycentric, compatible_matches, surface_samples
+from faceapp.core.correspondence import (SurfaceIndex, closest_barycentric, closest_on_segments, compatible_matches,
+                                        match_openings, surface_samples)
 from faceapp.core.nonrigid import RegistrationOptions, RegistrationResult, register, register_iter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -136,6 +137,73 @@ def test_vertex_normals_of_a_moving_mesh_are_the_plain_function_s_numbers(templa
         np.testing.assert_allclose(np.linalg.norm(normals[:-1], axis=1), 1.0, atol=1e-12)
     with pytest.raises(ValueError):
         VertexNormals(triangles, n - 2)
+
+
+def test_holes_are_boundary_curves_and_match_openings_of_their_place_and_size():
+    """A grid with two square holes: two hole curves and the outer rim; an opening near a hole
+    and of its size is matched onto the hole's edge (exact closest points), one twice the size,
+    far off, or wanting a curve a better-centred opening took is not."""
+    plane = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(
+        np.array([[0, 0, 0], [4, 0, 0], [4, 2, 0], [0, 2, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]), 0.05))
+    plane.merge_vertices()
+    centres = plane.triangles_center
+    holes = [np.array([1.0, 1.0, 0.0]), np.array([3.0, 1.0, 0.0])]
+    cut = np.zeros(len(plane.faces), bool)
+    for c in holes:
+        cut |= np.abs(centres[:, :2] - c[:2]).max(axis=1) < 0.3
+    plane.update_faces(~cut)
+    plane.remove_unreferenced_vertices()
+    index = SurfaceIndex(plane.vertices, plane.faces)
+    curves = index.boundary_curves
+    assert len(curves) == 3
+    rim = max(curves, key=lambda c: c.radius)
+    assert rim.radius > 1.0 and sorted(round(float(c.centre[0]), 1) for c in curves if c is not rim) == [1.0, 3.0]
+    angles = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    near = holes[0] + [0.05, 0.02, 0.01] + 0.3 * ring                 # the first hole's place and size
+    twice = holes[1] + 0.6 * ring                                      # the second hole's place, twice its size
+    far = np.array([2.0, 1.0, 0.0]) + 0.3 * ring                       # between the holes
+    second = holes[0] + [0.12, 0.0, 0.0] + 0.3 * ring                  # the first hole, less centred
+    matched = match_openings([near, twice, far, second], curves)
+    assert matched[1] is None and matched[2] is None and matched[3] is None
+    points, distances = matched[0]
+    hole = min(curves, key=lambda c: np.linalg.norm(c.centre - holes[0]))
+    np.testing.assert_allclose(np.abs(points[:, :2] - holes[0][:2]).max(axis=1), 0.3, atol=0.05)
+    expected, expected_distances = closest_on_segments(near, hole.starts, hole.ends)
+    np.testing.assert_allclose(points, expected)
+    np.testing.assert_allclose(distances, np.linalg.norm(points - near, axis=1))
+    # the segment projection itself: interior feet and clamped ends
+    foot, d = closest_on_segments(np.array([[0.5, 1.0, 0.0], [2.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.0]]),
+                                  np.array([[1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(foot, [[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(d, [1.0, 1.0])
+    assert SurfaceIndex(plane.vertices).boundary_curves == []
+
+
+def test_template_eyes_follow_the_target_s_eye_holes_when_their_landmarks_are_off(case, template):
+    """The ground-truth face has holes at its eyes and mouth. With the eye landmarks moved 2% of
+    the face size outward, the template's eye openings still end on the holes' edges when
+    openings are matched onto holes, and farther off without it."""
+    landmarks = case.landmarks.copy()
+    names = list(template.landmark_names)
+    eyes = [i for i, n in enumerate(names) if n.startswith("eye_")]
+    centre = landmarks[eyes].mean(axis=0)
+    outward = landmarks[eyes] - centre
+    landmarks[eyes] += 0.02 * case.face_size * outward / np.linalg.norm(outward, axis=1, keepdims=True)
+    index = SurfaceIndex.from_mesh(case.mesh)
+    eye_curves = [c for c in index.boundary_curves
+                  if min(np.linalg.norm(c.centre - case.true_landmarks[names.index(f"eye_inner_{side}")])
+                         for side in "LR") < 0.1 * case.face_size]
+    assert len(eye_curves) == 2
+
+    def gap(options):
+        dense = register(index, landmarks, template, options).dense
+        loops = [dense[np.asarray(template.dense.openings[name])] for name in ("eye_L", "eye_R")]
+        return max(float(np.median(np.min([closest_on_segments(loop, c.starts, c.ends)[1] for c in eye_curves],
+                                          axis=0))) for loop in loops) / case.face_size
+
+    matched, unmatched = gap(RegistrationOptions()), gap(RegistrationOptions(match_openings=False))
+    assert matched < 0.002 < unmatched
 
 
 # ---------------------------------------------------------------------- metrics

@@ -153,6 +153,9 @@ def test_cli_writes_the_conformed_template_and_the_report(template, small_case, 
             "warnings"} <= set(r)
     assert set(r["fit_error"]) == {"mean", "p95", "max"}
     assert r["dense_vertices"] == template.dense.n_vertices
+    # the ground-truth face has open eyes and mouth: the report and the summary say they were matched
+    assert sorted(r["matched_openings"]) == ["eye_L", "eye_R", "mouth"]
+    assert any(line.startswith("openings matched onto the target's holes:") for line in printed)
     assert {"load", "rigid", "nonrigid_coarse", "nonrigid_dense", "total"} <= set(report["timings_s"])
     conformed = load_mesh(out / "conformed.ply").mesh
     neutral = load_mesh(out / "template_neutral.ply").mesh

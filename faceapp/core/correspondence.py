@@ -14,6 +14,10 @@ one side).
 Matches that land on the target's open boundary (a mesh's boundary edges, a cloud's estimated
 rim) are flagged ``on_boundary``: a template vertex beyond the edge of a scan would otherwise
 be pulled onto the edge (SPEC section 1).
+
+A mesh's boundary is also kept as closed curves (:attr:`SurfaceIndex.boundary_curves`): a
+template opening (mouth, eye) whose place and size match one of them, a hole of the target
+(:func:`match_openings`), is matched onto that hole's edge.
 """
 
 from __future__ import annotations
@@ -38,6 +42,81 @@ CLOUD_NEIGHBOURS = 16
 #: a cloud point is on the boundary when its neighbours' centroid is this far off it in the
 #: tangent plane, relative to their mean distance (0 inside a uniform patch, ~0.64 on a straight edge)
 CLOUD_BOUNDARY_OFFSET = 0.4
+
+
+#: match_openings: a target hole stands for a template opening when their centres are at most
+#: this many opening radii apart and their radii within this ratio (measured on fitted faces:
+#: matching holes 0.07-0.20 radii apart, radius ratio 0.94-1.18; other holes and the rims of
+#: face scans 3.3 radii and more)
+OPENING_CENTRE_TOLERANCE = 0.5
+OPENING_RADIUS_RATIO = (0.6, 1.7)
+
+
+@dataclass(frozen=True, eq=False)
+class BoundaryCurve:
+    """One closed boundary curve of a target mesh: a hole, or the outer rim of a scan.
+
+    starts, ends : (s, 3) float  its edges' end points
+    centre       : (3,) float    mean of its vertices
+    radius       : float         mean distance of its vertices from the centre
+    """
+
+    starts: FloatArray
+    ends: FloatArray
+    centre: FloatArray
+    radius: float
+
+
+def closest_on_segments(points, starts, ends) -> tuple[FloatArray, FloatArray]:
+    """The closest point of every query point on a set of segments, by brute force (a boundary
+    curve has tens to thousands of edges, an opening tens of vertices).
+
+    points       : (m, 3) float
+    starts, ends : (s, 3) float  the segments (s >= 1)
+    returns      : (m, 3) float closest points, (m,) float their distances
+    """
+    q = np.asarray(points, dtype=np.float64)
+    a, b = np.asarray(starts, dtype=np.float64), np.asarray(ends, dtype=np.float64)
+    edge = b - a
+    length2 = np.einsum("ij,ij->i", edge, edge)
+    # (m, s) position along each segment, clamped to it
+    along = np.einsum("msd,sd->ms", q[:, None, :] - a[None], edge) / np.where(length2 > 0, length2, 1.0)
+    along = np.clip(along, 0.0, 1.0)
+    foot = a[None] + along[:, :, None] * edge[None]
+    squared = np.einsum("msd,msd->ms", foot - q[:, None], foot - q[:, None])
+    best = np.argmin(squared, axis=1)
+    rows = np.arange(len(q))
+    return foot[rows, best], np.sqrt(squared[rows, best])
+
+
+def match_openings(openings, curves) -> list[tuple[FloatArray, FloatArray] | None]:
+    """Each template opening's counterpart among the target's boundary curves, if it has one.
+
+    openings : list of (k, 3) float  the current positions of each opening's loop vertices
+    curves   : list of :class:`BoundaryCurve`
+    returns  : per opening, None or ((k, 3) closest points on its curve, (k,) distances). A curve
+               stands for an opening when their centres are at most OPENING_CENTRE_TOLERANCE
+               opening radii apart and the radii within OPENING_RADIUS_RATIO; each curve serves
+               one opening (the nearest first).
+    """
+    low, high = OPENING_RADIUS_RATIO
+    pairs = []
+    for i, loop in enumerate(openings):
+        centre = loop.mean(axis=0)
+        radius = float(np.linalg.norm(loop - centre, axis=1).mean())
+        if radius <= 0:
+            continue
+        for j, curve in enumerate(curves):
+            apart = float(np.linalg.norm(curve.centre - centre)) / radius
+            if apart <= OPENING_CENTRE_TOLERANCE and low <= curve.radius / radius <= high:
+                pairs.append((apart, i, j))
+    matched: list = [None] * len(openings)
+    used = set()
+    for _, i, j in sorted(pairs):
+        if matched[i] is None and j not in used:
+            matched[i] = closest_on_segments(openings[i], curves[j].starts, curves[j].ends)
+            used.add(j)
+    return matched
 
 
 @dataclass(frozen=True, eq=False)
@@ -256,6 +335,30 @@ class SurfaceIndex:
         offset -= np.einsum("ij,ij->i", offset, normal)[:, None] * normal
         spread = distance[:, 1:].mean(axis=1)
         return np.linalg.norm(offset, axis=1) > CLOUD_BOUNDARY_OFFSET * np.where(spread > 0, spread, np.inf)
+
+    @cached_property
+    def boundary_curves(self) -> list[BoundaryCurve]:
+        """The mesh's boundary as closed curves, one per connected run of boundary edges (none for
+        a point cloud or a closed mesh)."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        if self.is_points or not self.triangle_boundary_edge.any():
+            return []
+        f = self.triangles
+        edges = np.concatenate([f[self.triangle_boundary_edge[:, k]][:, [k, (k + 1) % 3]] for k in range(3)])
+        used, compact = np.unique(edges, return_inverse=True)
+        compact = compact.reshape(-1, 2)
+        graph = coo_matrix((np.ones(len(compact)), (compact[:, 0], compact[:, 1])), shape=(len(used), len(used)))
+        count, label = connected_components(graph, directed=False)
+        curves = []
+        for c in range(count):
+            points = self.vertices[used[label == c]]
+            centre = points.mean(axis=0)
+            own = compact[label[compact[:, 0]] == c]
+            curves.append(BoundaryCurve(starts=self.vertices[used[own[:, 0]]], ends=self.vertices[used[own[:, 1]]],
+                                        centre=centre, radius=float(np.linalg.norm(points - centre, axis=1).mean())))
+        return curves
 
     # ------------------------------------------------------------------ queries
     def closest(self, points, search_radius: float | None = None, candidates: int | None = None) -> SurfaceMatches:

@@ -45,12 +45,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from faceapp.core.correspondence import SurfaceIndex, compatible_matches
+from faceapp.core.correspondence import SurfaceIndex, compatible_matches, match_openings
 from faceapp.core.geometry import VertexNormals, triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
 from faceapp.core.sparse_factor import DiagonalShift, RefactorableFactor
-from faceapp.core.types import FloatArray, as_finite_points
+from faceapp.core.types import BoolArray, FloatArray, as_finite_points
 
 COARSE_EXTENTS = ("head", "face")
 #: closest-point queries look this many times the match distance limit far (farther matches are
@@ -132,6 +132,11 @@ class RegistrationOptions:
                          lids have no counterpart on a closed-mouth scan or a sculpted bust.
                          Measured mixed on the shared targets' flipped triangles (1-2 rings: fewer
                          on some, more on others), so 0 by default
+    match_openings     : a template opening (mouth, eye) whose place and size match a hole of the
+                         target mesh (:func:`faceapp.core.correspondence.match_openings`) has its
+                         loop vertices matched onto the hole's edge, where the surface matches
+                         see only the boundary filter (game and sculpted heads with open eyes or
+                         mouths; scans and clouds have no such holes, and nothing changes)
     fold_repairs       : after a level, while triangles are flipped, drop the matches around them
                          and rerun its last schedule step (at most this many times)
     untangle_folds     : after the last level, remove the triangles still turned over by a local
@@ -262,6 +267,7 @@ class RegistrationOptions:
     fold_repairs: int = 2
     untangle_folds: bool = True
     opening_rings: int = 0
+    match_openings: bool = True
     similarity_membrane: float = 0.0
     deformation_smoothness: float = 0.0
     deformation_identity: float = 0.0
@@ -378,6 +384,8 @@ class RegistrationResult:
     head_fitted         : the coarse stage's stiff steps fitted the head level
     head_choice         : when the coverage was unsure (``options.head_unsure``), the mean fit error
                           (fraction of the face size) with and without the head: {"head", "face"}
+    matched_openings    : the template openings (of ``mouth``, ``eye_L``, ``eye_R``) the dense fit
+                          ended matched onto a hole of the target (``options.match_openings``)
     """
 
     dense: FloatArray
@@ -394,6 +402,7 @@ class RegistrationResult:
     head_coverage: float = 0.0
     head_fitted: bool = False
     head_choice: dict | None = None
+    matched_openings: tuple[str, ...] = ()
 
 
 def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1.0, placed=None) -> FloatArray:
@@ -651,6 +660,7 @@ class _LevelFit:
         n = len(rest)
         self.n = n
         self.vertex_normals = VertexNormals(self.triangles, n)
+        self.openings = [np.asarray(loop, dtype=np.int64) for loop in level.openings.values()]
         g, pairs = edge_operator(self.triangles, n)
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
@@ -849,6 +859,26 @@ def _data_targets(x: FloatArray, matches, is_points: bool) -> tuple[FloatArray, 
     return x - offset[:, None] * matches.face_normals, np.abs(offset)
 
 
+def _onto_matched_holes(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, projected: FloatArray, offset: FloatArray,
+                        keep: BoolArray, no_data, max_distance: float) -> tuple[FloatArray, FloatArray]:
+    """The data targets with every opening that matches a target hole matched onto its edge:
+    (projected (n, 3), offset (n,)), copies; ``keep`` (n,) bool is set for those vertices in place.
+    Vertices in ``no_data`` (n,) bool, or farther than ``max_distance`` from the edge, keep
+    their surface match."""
+    holes = match_openings([x[loop] for loop in fit.openings], index.boundary_curves)
+    projected, offset = projected.copy(), offset.copy()
+    for loop, hole in zip(fit.openings, holes):
+        if hole is None:
+            continue
+        points, distances = hole
+        use = distances <= max_distance
+        if no_data is not None:
+            use &= ~no_data[loop]
+        projected[loop[use]], offset[loop[use]] = points[use], distances[use]
+        keep[loop[use]] = True
+    return projected, offset
+
+
 def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landmarks: FloatArray,
                schedule, stage: str, options: RegistrationOptions, face_size: float, clock: _Clock,
                target_curvature=None, first_iteration: int = 0, no_data=None, release: float = 1.0):
@@ -893,8 +923,10 @@ def _fit_level(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, target_landma
                 keep &= _curvature_agrees(fit, x, matches, index, target_curvature, face_size)
             if no_data is not None:
                 keep &= ~no_data
-            w = options.data_weight * keep.astype(np.float64)
             projected, offset = _data_targets(x, matches, index.is_points)
+            if options.match_openings and fit.openings and index.boundary_curves:
+                projected, offset = _onto_matched_holes(fit, x, index, projected, offset, keep, no_data, max_distance)
+            w = options.data_weight * keep.astype(np.float64)
             rhs = (fit.pad_rows(w[:, None] * projected) + b * fit.smooth_rhs(x) + c * landmark_rhs
                    + m * fit.membrane_rest)
             diagonal = np.full(fit.size, 1e-9 * (1.0 + b))
@@ -1208,10 +1240,16 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     totals = clock.totals
     timings = {"rigid": totals.get("rigid", 0.0), "affine": totals.get("affine", 0.0),
                "nonrigid_coarse": totals.get("coarse", 0.0), "nonrigid_dense": totals.get("dense", 0.0)}
+    matched = ()
+    if options.match_openings and index.boundary_curves:
+        holes = match_openings([x_dense[np.asarray(v, dtype=np.int64)] for v in dense.openings.values()],
+                               index.boundary_curves)
+        matched = tuple(name for name, hole in zip(dense.openings, holes) if hole is not None)
     return RegistrationResult(dense=x_dense, coarse=x_coarse, similarity=similarity, affine=affine,
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
                               face_size=face_size, flipped_normals=flipped, residual=residual,
-                              rest_fraction=rest_fraction, head_coverage=head_coverage, head_fitted=use_head)
+                              rest_fraction=rest_fraction, head_coverage=head_coverage, head_fitted=use_head,
+                              matched_openings=matched)
 
 
 def _closer_of_head_and_face(index, target_landmarks, template, options, landmark_weights, face_size: float):

@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QComboBox, QDoubleS
                                QHBoxLayout, QHeaderView, QLabel, QProgressBar, QPushButton, QSpinBox, QTableWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
+from faceapp.gui.expression_panel import opening_names
 from faceapp.gui.workers import error_text, start_worker
 
 #: the viewport shows the deforming template at most this often (seconds): every iteration
@@ -332,6 +333,9 @@ class FitPanel(QWidget):
                          f"max {100 * fit.get('max', 0):.2f}% of face size")
         if "coverage" in registration:
             lines.append(f"Coverage: {100 * registration['coverage']:.0f}% of the template over the target")
+        if registration.get("matched_openings"):
+            lines.append(f"Matched onto the target's holes: the {opening_names(registration['matched_openings'])} "
+                         "(their edges hold the template's lids and lips)")
         residuals = registration.get("landmark_residuals") or {}
         if residuals:
             lines.append(f"Landmark residual: mean {100 * residuals['mean']:.2f}%, worst {residuals['worst']}")

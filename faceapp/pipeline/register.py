@@ -287,6 +287,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "head_vertices": template.head.n_vertices if result.head_fitted else 0,
             "head_coverage": float(result.head_coverage),
             "head_choice": None if result.head_choice is None else dict(result.head_choice),
+            "matched_openings": list(result.matched_openings),
             "iterations": dict(result.iterations),
             "face_size": size,
             "fit_error": fit,

@@ -80,6 +80,8 @@ def run(args) -> int:
           f"max {100 * fit['max']:.2f}% of face size, {reg['flipped_triangles']} flipped triangles, "
           f"{t['total']:.2f} s (rigid {t['rigid']:.2f}, coarse {t['nonrigid_coarse']:.2f}, "
           f"dense {t['nonrigid_dense']:.2f})")
+    if reg.get("matched_openings"):
+        print(f"openings matched onto the target's holes: {', '.join(reg['matched_openings'])}")
     flagged = report["landmarks"]["flagged"]
     if report["landmarks"]["method"] != "file":
         counts = ", ".join(f"{n} {s}" for s, n in report["landmarks"].get("source_counts", {}).items())
