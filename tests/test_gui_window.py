@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QMimeData, QPointF, Qt, QThreadPool, QTimer, QUrl
+from PySide6.QtCore import QMimeData, QPoint, QPointF, Qt, QThreadPool, QTimer, QUrl
 from PySide6.QtGui import QDragEnterEvent, QDropEvent, QImage
 from PySide6.QtWidgets import QApplication, QMessageBox
 
@@ -22,6 +22,7 @@ def window(qtbot, tmp_path):
     win.show()
     qtbot.waitExposed(win)
     yield win
+    win.project.mark_saved()    # a test that failed midway leaves no question to hang the run on
     win.close()
     # the window's background workers (target description) finish before the next test
     assert QThreadPool.globalInstance().waitForDone(120000)
@@ -295,13 +296,20 @@ def test_the_viewport_is_interactive_even_after_off_screen_rendering(qtbot, monk
 
 
 def test_the_fit_parameters_choose_the_head_or_the_face_mask(window, qtbot):
-    """The fit panel's head check box is the registration's coarse extent, both ways."""
+    """The fit panel's head check box is the registration's coarse extent, both ways; its holes
+    check box is whether openings are matched onto the target's holes."""
     panel = window.fit_panel
     assert window.project.options.coarse_extent == "head" and panel.head_check.isChecked()
     qtbot.mouseClick(panel.head_check, Qt.MouseButton.LeftButton)
     assert window.project.options.coarse_extent == "face" and not panel.head_check.isChecked()
     qtbot.mouseClick(panel.head_check, Qt.MouseButton.LeftButton)
     assert window.project.options.coarse_extent == "head"
+    assert window.project.options.match_openings and panel.holes_check.isChecked()
+    # on its box (the widget spans the form's width, its middle can be past the label)
+    qtbot.mouseClick(panel.holes_check, Qt.MouseButton.LeftButton, pos=QPoint(8, panel.holes_check.height() // 2))
+    assert not window.project.options.match_openings and not panel.holes_check.isChecked()
+    panel.reset_options()
+    assert window.project.options.match_openings and panel.holes_check.isChecked()
     assert window.project.dirty                         # an options change is a change to save
     with DialogAnswer(QMessageBox.StandardButton.Discard) as answers:
         window.close()

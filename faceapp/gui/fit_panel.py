@@ -166,6 +166,12 @@ class FitPanel(QWidget):
                                    "alone; off: the face mask only (e.g. for a face-only scan)")
         self.head_check.toggled.connect(self._from_widgets)
         form.addRow(self.head_check)
+        self.holes_check = QCheckBox("Match open eyes and mouth to the target's holes")
+        self.holes_check.setToolTip("A target with holes at the eyes or mouth (a game or sculpted head) gets the "
+                                    "template's lids and lips fitted onto their edges; off: the landmarks alone "
+                                    "place them. Scans and point clouds have no such holes.")
+        self.holes_check.toggled.connect(self._from_widgets)
+        form.addRow(self.holes_check)
         self.smoothness = QComboBox()
         from faceapp.core.nonrigid import SMOOTHNESS_TERMS
 
@@ -244,6 +250,7 @@ class FitPanel(QWidget):
         try:
             self.dense_check.setChecked(options.dense)
             self.head_check.setChecked(options.coarse_extent == "head")
+            self.holes_check.setChecked(options.match_openings)
             self.smoothness.setCurrentText(options.smoothness)
             self.coarse_table.set_schedule(options.coarse_schedule)
             self.dense_table.set_schedule(options.dense_schedule)
@@ -256,7 +263,8 @@ class FitPanel(QWidget):
         if self._loading:
             return
         values = {"dense": self.dense_check.isChecked(), "smoothness": self.smoothness.currentText(),
-                  "coarse_extent": "head" if self.head_check.isChecked() else "face"}
+                  "coarse_extent": "head" if self.head_check.isChecked() else "face",
+                  "match_openings": self.holes_check.isChecked()}
         try:
             values["coarse_schedule"] = self.coarse_table.schedule()
             values["dense_schedule"] = self.dense_table.schedule()
