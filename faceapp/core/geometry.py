@@ -48,7 +48,7 @@ def vertex_normals(vertices, triangles, weighted_normals=None) -> FloatArray:
 
 class VertexNormals:
     """Unit area-weighted vertex normals of a mesh whose vertices move and whose triangles stay:
-    the same values as :func:`vertex_normals`, about 2.5 times faster on the registration's
+    the same values as :func:`vertex_normals`, 1.6 times faster on the registration's
     template levels (the corner-to-vertex sums are one sparse product, built once).
 
     triangles  : (t, 3) int
