@@ -50,7 +50,7 @@ from faceapp.core.geometry import VertexNormals, triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
 from faceapp.core.sparse_factor import DiagonalShift, RefactorableFactor
-from faceapp.core.types import BoolArray, FloatArray, as_finite_points
+from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points
 
 COARSE_EXTENTS = ("head", "face")
 #: closest-point queries look this many times the match distance limit far (farther matches are
@@ -660,7 +660,7 @@ class _LevelFit:
         n = len(rest)
         self.n = n
         self.vertex_normals = VertexNormals(self.triangles, n)
-        self.openings = [np.asarray(loop, dtype=np.int64) for loop in level.openings.values()]
+        self.openings = _opening_loops(level)
         g, pairs = edge_operator(self.triangles, n)
         self.g = g
         self.rest_lengths = np.linalg.norm(g @ rest, axis=1)
@@ -859,13 +859,24 @@ def _data_targets(x: FloatArray, matches, is_points: bool) -> tuple[FloatArray, 
     return x - offset[:, None] * matches.face_normals, np.abs(offset)
 
 
+def _opening_loops(level) -> list[IntArray]:
+    """The level's opening loops (mouth, eye_L, eye_R) as vertex-index arrays, in its order."""
+    return [np.asarray(loop, dtype=np.int64) for loop in level.openings.values()]
+
+
+def _hole_matches(loops, x: FloatArray, index: SurfaceIndex):
+    """:func:`match_openings` of the opening ``loops`` at the vertices ``x``: per loop, None or
+    (its points on the matched hole's edge, their distances)."""
+    return match_openings([x[loop] for loop in loops], index.boundary_curves)
+
+
 def _onto_matched_holes(fit: _LevelFit, x: FloatArray, index: SurfaceIndex, projected: FloatArray, offset: FloatArray,
                         keep: BoolArray, no_data, max_distance: float) -> tuple[FloatArray, FloatArray]:
     """The data targets with every opening that matches a target hole matched onto its edge:
     (projected (n, 3), offset (n,)), copies; ``keep`` (n,) bool is set for those vertices in place.
     Vertices in ``no_data`` (n,) bool, or farther than ``max_distance`` from the edge, keep
     their surface match."""
-    holes = match_openings([x[loop] for loop in fit.openings], index.boundary_curves)
+    holes = _hole_matches(fit.openings, x, index)
     projected, offset = projected.copy(), offset.copy()
     for loop, hole in zip(fit.openings, holes):
         if hole is None:
@@ -1242,8 +1253,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
                "nonrigid_coarse": totals.get("coarse", 0.0), "nonrigid_dense": totals.get("dense", 0.0)}
     matched = ()
     if options.match_openings and index.boundary_curves:
-        holes = match_openings([x_dense[np.asarray(v, dtype=np.int64)] for v in dense.openings.values()],
-                               index.boundary_curves)
+        holes = _hole_matches(_opening_loops(dense), x_dense, index)
         matched = tuple(name for name, hole in zip(dense.openings, holes) if hole is not None)
     return RegistrationResult(dense=x_dense, coarse=x_coarse, similarity=similarity, affine=affine,
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
