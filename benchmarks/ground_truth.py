@@ -98,12 +98,15 @@ def _head_mesh(vertices) -> Mesh:
 
 #: seeded identities: (seed, strength); E is a strongly different face
 FACES = {"A": (11, 1.0), "B": (12, 1.0), "C": (13, 1.0), "D": (14, 1.0), "E": (15, 2.0)}
+#: held-out identities (seeds 100..111, typical faces): no default was chosen on them; a change
+#: measured better on the cases of FACES is kept only if it holds here too
+HELDOUT_FACES = {f"H{k}": (100 + k, 1.0) for k in range(12)}
 
 
 @functools.lru_cache(maxsize=None)
 def face(name: str) -> Face:
     """The identity ``name`` (see :data:`FACES`): neutral + seeded weighted identity modes."""
-    seed, strength = FACES[name]
+    seed, strength = {**FACES, **HELDOUT_FACES}[name]
     neutral, modes = ict_model()
     rng = np.random.default_rng(seed)
     coefficients = np.clip(rng.normal(0.0, 1.0, ICT_IDENTITIES), -2.5, 2.5) * strength
@@ -201,11 +204,21 @@ CASES = {
                       "strongly different face, perturbed landmarks, random rotation"),
 }
 
+#: one case per held-out identity: re-meshed at 8k / 15k / 30k vertices, every other one in other
+#: units and a random orientation
+HELDOUT_CASES = {
+    f"heldout{k}_{(8, 15, 30)[k % 3]}k" + ("_rot" if k % 2 else ""):
+        (f"H{k}", ("mesh", (8_000, 15_000, 30_000)[k % 3]), f"random:{40 + k}" if k % 2 else None,
+         (0.1, 1.0, 30.0)[k % 3] if k % 2 else 1.0, False, "held-out identity")
+    for k in range(len(HELDOUT_FACES))
+}
+
 QUICK_CASES = ("remesh20k_B", "points_A", "stretch_y_A", "scale0.01_B_rot", "lmnoise_C")
 
 
-def case_names(quick: bool = False) -> list[str]:
-    return list(QUICK_CASES if quick else CASES)
+def case_names(quick: bool = False, heldout: bool = False) -> list[str]:
+    """The cases' names: every case of :data:`CASES` (or the quick subset), then the held-out ones."""
+    return list(QUICK_CASES if quick else CASES) + (list(HELDOUT_CASES) if heldout else [])
 
 
 def _linear(spec) -> np.ndarray:
@@ -234,7 +247,7 @@ def make_case(name: str, template=None) -> GroundTruthCase:
         from faceapp.io.template import load_template
 
         template = load_template()
-    face_name, geometry, linear_spec, scale, perturb, description = CASES[name]
+    face_name, geometry, linear_spec, scale, perturb, description = {**CASES, **HELDOUT_CASES}[name]
     identity = face(face_name)
     seed = sum(ord(c) for c in name)
     true_landmarks_ict = identity.vertices[np.asarray(template.landmark_ict_vertices)]
@@ -270,5 +283,5 @@ def cases(quick: bool = False, template=None, names=None):
 
 
 if __name__ == "__main__":
-    for name, spec in CASES.items():
+    for name, spec in {**CASES, **HELDOUT_CASES}.items():
         print(f"{name:24s} {spec[-1]}")
