@@ -214,7 +214,9 @@ class RegistrationOptions:
                          group with bending (0.03-10) and instead of it (0.1-30, ``smoothness=
                          "none"``); with the warp and no bending at 0.1: stretched faces 2.22 ->
                          1.80, normal faces 2.57 -> 2.60, clouds 1.76 -> 2.07 and face C 2.1 ->
-                         3.3 (8 cases): off by default
+                         3.3 (8 cases). Round 8 (ADR 0003): 0.1 with ``bending_factor`` 0.5 better
+                         on every group of faces A-E (meshes 1.03 -> 0.89), but the same on the
+                         12 held-out faces (0.72), their worst much worse: off by default
     deformation_identity : weight of Sumner-Popovic's identity term (every triangle's deformation
                          gradient kept near I: resists local scale change). 0.01-0.1: clouds
                          better (1.86 -> 1.64), stretched faces worse (2.55 -> 3.45): off
