@@ -124,6 +124,44 @@ def test_point_cloud_of_a_face(new_identity, template):
     assert cKDTree(points).query(proposal.positions)[0].max() == 0.0
 
 
+def test_cleaned_cloud_drops_strays_and_flattens_noise():
+    """The cloud drawn for the detector: outliers left out, the noise across the surface removed."""
+    from faceapp.core.geometry import cleaned_cloud
+
+    rng = np.random.default_rng(3)
+    plane = np.c_[rng.uniform(0, 1, (5000, 2)), np.zeros(5000)]
+    noisy = plane + [0.0, 0.0, 1.0] * rng.normal(0, 0.004, (5000, 1))
+    strays = rng.uniform([0, 0, 0.2], [1, 1, 1], (20, 3))
+    kept, points, normals = cleaned_cloud(np.vstack([noisy, strays]))
+    assert set(range(5000, 5020)).isdisjoint(kept) and len(kept) > 4950
+    assert np.abs(points[:, 2]).std() < 0.3 * np.abs(noisy[:, 2]).std()
+    assert np.abs(normals[:, 2]).min() > 0.95
+
+
+def test_point_cloud_with_outliers_detector_alone(new_identity, template):
+    """A noisy cloud with 2% stray points, the detector alone: it reads the cleaned, smoothly shaded
+    splats (drawn from the raw points: median 1.57%, max 3.36% of face size)."""
+    from faceapp.pipeline.propose import propose_landmarks
+
+    head, vertices = new_identity
+    rng = np.random.default_rng(5)
+    tris = head.vertices[head.triangles]
+    area = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    which = rng.choice(len(tris), 40_000, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(len(which))), rng.random(len(which))
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    truth = vertices[template.landmark_ict_vertices]
+    size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
+    points = np.einsum("mk,mkd->md", bary, tris[which]) + rng.normal(0, 0.002 * size, (len(which), 3))
+    strays = rng.choice(len(points), 800, replace=False)
+    points[strays] = rng.uniform(points.min(axis=0), points.max(axis=0), (800, 3))
+    proposal = propose_landmarks(Mesh.points(points), check=False)
+    errors = _errors(proposal.positions, truth)
+    # measured: median 1.14%, max 2.50% of the face size
+    assert np.median(errors) < 0.014
+    assert errors.max() < 0.03
+
+
 def test_cli_writes_a_valid_landmark_file(tmp_path, target_file, template):
     from faceapp.cli.main import main
     from faceapp.io.landmarks import read_landmarks

@@ -115,6 +115,36 @@ def point_cloud_normals(points, neighbours: int = 16, neighbour_index=None) -> F
     return normals
 
 
+def cleaned_cloud(points, neighbours: int = 16, normal_neighbours: int = 32,
+                  isolation: float = 3.0) -> tuple[IntArray, FloatArray, FloatArray]:
+    """A noisy point cloud made to look like its surface (for display, not for fitting).
+
+    Drops isolated points (whose ``neighbours``-th neighbour is more than ``isolation`` times the
+    median such distance away: stray outliers), moves every kept point onto the PCA plane of its
+    ``neighbours`` nearest kept points (removes the scanner's noise across the surface) and gives
+    it the PCA normal of its ``normal_neighbours`` nearest (smooth shading).
+
+    points  : (m, 3) float
+    returns : ((k,) int indices of the kept points, (k, 3) float their new positions, (k, 3) float
+              unit normals oriented like :func:`point_cloud_normals`)
+    """
+    p = np.ascontiguousarray(as_points(points), dtype=np.float64)
+    k = min(max(normal_neighbours, neighbours) + 1, len(p))
+    if len(p) <= neighbours + 1:
+        return np.arange(len(p)), p.copy(), point_cloud_normals(p, k, None)
+    distance, _ = kd_tree(p).query(p, k=neighbours + 1)
+    reach = distance[:, neighbours]
+    kept = np.flatnonzero(reach <= isolation * np.median(reach))
+    q = p[kept]
+    k = min(k, len(q))
+    _, index = kd_tree(q).query(q, k=k)
+    index = np.asarray(index, dtype=np.int64)
+    near = index[:, :min(neighbours + 1, k)]
+    plane_normals = point_cloud_normals(q, near.shape[1], near)
+    offset = np.einsum("ij,ij->i", q - q[near].mean(axis=1), plane_normals)
+    return kept, q - offset[:, None] * plane_normals, point_cloud_normals(q, k, index)
+
+
 def smallest_eigenvectors(matrices) -> FloatArray:
     """(m, 3) float: a unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix.
 

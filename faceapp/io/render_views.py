@@ -7,8 +7,11 @@ projection. It returns the RGB image and the depth buffer (distance from the vie
 plane along its forward axis, NaN where nothing was drawn), which is all the core needs to
 back-project 2D points onto the surface.
 
-Point clouds are drawn as flat splats about twice the point spacing wide, lit through the
-points' normals (the file's, else PCA estimates), so they read as a closed, shaded surface.
+Point clouds are drawn as flat splats about three times the point spacing wide, lit through
+the points' normals (the file's, else PCA estimates), so they read as a closed, shaded surface.
+Stray outliers are left out and the noise across the surface is smoothed away first
+(:func:`faceapp.core.geometry.cleaned_cloud`): on a noisy cloud the detector otherwise reads the
+speckled shading and gaps, not the face (measured: the brows 4-7% of face size off).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from faceapp.core.landmark_detection import OrthoView
 from faceapp.core.mesh import Mesh
 
 SKIN_COLOR = (0.80, 0.68, 0.60)
+SPLAT_WIDTH = 3.2            # a cloud's splats, in point spacings (2: gaps show between random points)
 # camera-light positions (camera coordinates: +z towards the viewer, +y up) and intensities
 _LIGHTS = (((0.5, 0.6, 1.0), 0.75), ((-0.7, -0.2, 1.0), 0.35))
 _AMBIENT = 0.15
@@ -71,14 +75,15 @@ class ViewRenderer:
     size : the initial image size in pixels; each view is rendered at its own (square) size.
 
     Large targets are drawn at the detail a view needs (software OpenGL spends its time per
-    triangle): whole-object views of a mesh above ``PROXY_ABOVE`` triangles (a cloud above
-    as many points) draw a quadric-clustered proxy (a random subset for a cloud); views
+    triangle): whole-object views of a mesh above ``PROXY_ABOVE`` triangles draw a
+    quadric-clustered proxy (a cloud is drawn through at most ``CLOUD_POINTS`` of its points); views
     zoomed onto part of the object draw only the full-resolution elements within the view's
     width of its centre (the face and what surrounds it; the depth buffer still comes from
     the real surface there).
     """
 
     PROXY_ABOVE = 150_000
+    CLOUD_POINTS = 100_000        # a bigger cloud is drawn through a random subset this large
     LOCAL_ABOVE = 20_000
 
     def __init__(self, mesh: Mesh, size: int = 320, color=SKIN_COLOR):
@@ -101,17 +106,25 @@ class ViewRenderer:
         self._points = mesh.is_points
         self._vertices = mesh.vertices
         # a cloud is lit through its point normals; a mesh's actors get VTK's own normals
-        self._normals = mesh.vertex_normal_estimate if self._points else None
+        self._normals = None
         if self._points:
-            self._elements = np.arange(mesh.n_vertices)[:, None]
-            centres = mesh.vertices
-            self._spacing = point_spacing(mesh.vertices)
+            from faceapp.core.geometry import cleaned_cloud
+
+            drawn = np.arange(mesh.n_vertices)
+            if len(drawn) > self.CLOUD_POINTS:     # more points than the views have pixels
+                drawn = np.sort(np.random.default_rng(0).choice(len(drawn), self.CLOUD_POINTS, replace=False))
+            kept, self._vertices, self._normals = cleaned_cloud(mesh.vertices[drawn])
+            if mesh.vertex_normals is not None:
+                self._normals = mesh.vertex_normal_estimate[drawn[kept]]
+            self._elements = np.arange(len(kept))[:, None]
+            centres = self._vertices
+            self._spacing = point_spacing(self._vertices)
         else:
             self._elements = mesh.triangles
             centres = mesh.vertices[self._elements].mean(axis=1) if len(self._elements) else np.zeros((0, 3))
             self._spacing = 0.0
         self._centres = cKDTree(centres) if len(self._elements) > self.LOCAL_ABOVE else None
-        self._diameter = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) if mesh.n_vertices else 0.0
+        self._diameter = float(np.linalg.norm(np.ptp(self._vertices, axis=0))) if len(self._vertices) else 0.0
         self._actors: dict[str, tuple] = {}        # level -> (actor, point spacing), made when first needed
         self._local_key = None
 
@@ -139,13 +152,9 @@ class ViewRenderer:
         return actor, spacing
 
     def _proxy(self):
+        """The whole-object level of a big mesh (a cloud has at most CLOUD_POINTS points drawn)."""
         if "proxy" not in self._actors:
-            count = len(self._elements)
-            if self._points:
-                which = np.random.default_rng(0).choice(count, self.PROXY_ABOVE, replace=False)
-                self._actors["proxy"] = self._add(which, self._spacing * np.sqrt(count / self.PROXY_ABOVE))
-            else:
-                self._actors["proxy"] = (self._clustered_proxy(), 0.0)
+            self._actors["proxy"] = (self._clustered_proxy(), 0.0)
         return "proxy"
 
     def _clustered_proxy(self, which=None, divisions: int | None = None):
@@ -189,7 +198,7 @@ class ViewRenderer:
                     self._actors["local"] = self._add(which, self._spacing)
                 self._local_key = key
             return "local"
-        if len(self._elements) > self.PROXY_ABOVE:
+        if not self._points and len(self._elements) > self.PROXY_ABOVE:
             return self._proxy()
         if "full" not in self._actors:
             self._actors["full"] = self._add(np.arange(len(self._elements)), self._spacing)
@@ -215,7 +224,7 @@ class ViewRenderer:
         near, far = view.clip
         camera.clipping_range = (near, far)
         if spacing > 0:
-            actor.prop.point_size = float(np.clip(2.0 * spacing / view.pixel_size, 1.0, 40.0))
+            actor.prop.point_size = float(np.clip(SPLAT_WIDTH * spacing / view.pixel_size, 1.0, 40.0))
         window.Render()
         image = _read_buffer(window, depth=False)[..., :3].astype(np.uint8)
         zbuffer = _read_buffer(window, depth=True)[..., 0].astype(np.float64)
