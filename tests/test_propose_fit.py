@@ -119,6 +119,26 @@ def test_fallback_on_a_stylised_head(target_file, template, repo_root):
     assert len(proposal.flagged) > 22          # a cartoon fitted by a human template: mostly "check"
 
 
+def test_a_detector_fooled_by_a_sparse_cloud_gives_way_to_the_geometric_fit(target_file, template, repo_root):
+    """old-man-max's 5k vertices as a point cloud: its splat renderings are coarse, and the best
+    "face" the detector finds fits the template badly; the geometric fit, far better, replaces it
+    (the detection's fit alone: median 81% of face size off)."""
+    from faceapp.io.landmarks import read_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.pipeline.propose import propose_landmarks
+
+    mesh = load_mesh(target_file("old-man-max")).mesh
+    truth = read_landmarks(repo_root / "tests" / "data" / "landmarks" / "old-man-max.json").as_array(
+        template.landmark_names)
+    proposal = propose_landmarks(Mesh.points(mesh.vertices), template=template)
+    assert any("replace the detection" in line for line in proposal.report)
+    assert set(proposal.sources) == {"fit"}
+    errors = _errors(proposal.positions, truth)
+    # measured: median 3.0%, max 5.1% of the face size
+    assert np.median(errors) < 0.04
+    assert not np.any((errors > 0.10) & (proposal.confidence >= 0.5))
+
+
 def test_fit_check_corrects_a_displaced_detector_landmark(target_file, template, repo_root):
     """A detector landmark far off (but claimed confident) disagrees with the fit: flagged, and
     the fit's position is near the truth."""

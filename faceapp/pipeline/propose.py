@@ -17,7 +17,10 @@ GUI call. Three paths, each landmark saying in ``sources`` which one placed it:
    renderings of stylised noses, and the fit both place it a few % of the face size off);
 3. **geometric fallback**, when no view gives a confident face (stylised or non-human faces,
    partial point clouds) or the detector is switched off: the pose from the symmetry plane,
-   nose and up, the size from the head's width, a landmark-free template fit ("fit").
+   nose and up, the size from the head's width, a landmark-free template fit ("fit"). It is
+   also tried when the fit to the detection scores badly (:data:`DOUBTFUL_SCORE`), and replaces
+   the detection when it fits far better (a detector fooled by a poor rendering, e.g. of a
+   sparse point cloud).
 
 :func:`refine_proposal` re-fits after the user moved a few landmarks (the rest follow);
 :func:`resolve_landmarks` turns a ``--landmarks`` argument ("auto" or a file) into a
@@ -49,6 +52,13 @@ AUTO = "auto"
 #: a geometric fallback fit scoring worse than this is refused (NoFaceFoundError): measured
 #: 0.004-0.011 on human faces, 0.015-0.031 on cartoons, a sphere, a torus and wrong starts
 FAILED_SCORE = 0.05
+#: a fit to the detection scoring worse than this has the geometric fit tried too (measured:
+#: 0.004-0.012 on human faces, 0.015-0.032 on the stylised ones and a partial side scan, 0.018-0.049
+#: where the detector read a poor rendering of a sparse point cloud wrong), which replaces the
+#: detection when it scores at most GEOMETRY_BETTER times as much (those clouds: 0.16-0.43; stylised
+#: faces: 0.8-1.0, where the geometric fit's landmarks are far worse)
+DOUBTFUL_SCORE = 0.012
+GEOMETRY_BETTER = 0.5
 #: refine_proposal: a landmark the user fixed pulls this many times a fully confident
 #: proposed one; the others pull with REFINE_OTHERS x confidence**2, so the corrected ones
 #: carry their neighbourhood along
@@ -210,7 +220,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     template : faceapp.io.template.Template (default: load_template())
     """
     from faceapp.core.correspondence import SurfaceIndex
-    from faceapp.core.landmark_fit import combine_landmarks, geometric_landmark_fit, landmark_fit
+    from faceapp.core.landmark_fit import combine_landmarks, landmark_fit
 
     start = time.perf_counter()
     if mesh.n_vertices < 3:
@@ -237,18 +247,15 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
         error = NoFaceFoundError("the detector was switched off")
     if error is not None:
         t0 = time.perf_counter()
-        triangles = None if mesh.is_points else mesh.triangles
         try:
-            fit = geometric_landmark_fit(surface, mesh.vertices, triangles, template)
+            fit = _geometric_fit(mesh, surface, template)
         except ValueError as failure:   # too few points, no symmetry plane or surface near it
             raise NoFaceFoundError(f"{error}; and no face pose from the geometry: {failure}") from None
         if fit.score > FAILED_SCORE:
             raise NoFaceFoundError(f"{error}; and the template does not fit the geometry (fit score "
                                    f"{fit.score:.3f} > {FAILED_SCORE}): not a face?")
         log = (f"no detection: {error}", _fit_line(fit, time.perf_counter() - t0))
-        return LandmarkProposal(names=tuple(template.landmark_names), positions=fit.positions,
-                                confidence=fit.confidence, sources=(SOURCE_FIT,) * len(fit.positions),
-                                detection=None, seconds=time.perf_counter() - start, report=log, fit=fit)
+        return _geometric_proposal(template, fit, None, start, log)
     log = tuple(detection.log)
     if not check:
         return LandmarkProposal(names=names, positions=detected, confidence=detected_confidence,
@@ -258,12 +265,38 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
         raise ValueError("the detector's landmark map does not match the template's landmarks")
     t0 = time.perf_counter()
     fit = landmark_fit(surface, template, detected, detected_confidence ** 2)
+    log += (_fit_line(fit, time.perf_counter() - t0),)
+    if fit.score > DOUBTFUL_SCORE:
+        t0 = time.perf_counter()
+        try:
+            geometric = _geometric_fit(mesh, surface, template)
+        except ValueError as failure:
+            log += (f"geometric fit not possible ({failure}): the detection stays",)
+        else:
+            log += (_fit_line(geometric, time.perf_counter() - t0),)
+            if geometric.score <= GEOMETRY_BETTER * fit.score:
+                log += (f"the geometric fit scores {geometric.score / fit.score:.2f} times the detection's: "
+                        "its landmarks replace the detection's",)
+                return _geometric_proposal(template, geometric, detection, start, log)
     positions, confidence, sources = combine_landmarks(detected, detected_confidence, fit)
     positions, sources = _nose_tip_on_geometry(mesh, surface, positions, sources, template)
-    log += (_fit_line(fit, time.perf_counter() - t0),)
     return LandmarkProposal(names=names, positions=positions, confidence=confidence, sources=sources,
                             detection=detection, seconds=time.perf_counter() - start, report=log, fit=fit,
                             detector_positions=detected)
+
+
+def _geometric_fit(mesh: Mesh, surface, template) -> LandmarkFit:
+    """The landmark-free template fit from the geometry's pose (ValueError when there is none)."""
+    from faceapp.core.landmark_fit import geometric_landmark_fit
+
+    return geometric_landmark_fit(surface, mesh.vertices, None if mesh.is_points else mesh.triangles, template)
+
+
+def _geometric_proposal(template, fit: LandmarkFit, detection, start: float, log) -> "LandmarkProposal":
+    """The landmarks read off a geometric fit (source "fit"); ``detection`` the one it replaced, or None."""
+    return LandmarkProposal(names=tuple(template.landmark_names), positions=fit.positions,
+                            confidence=fit.confidence, sources=(SOURCE_FIT,) * len(fit.positions),
+                            detection=detection, seconds=time.perf_counter() - start, report=tuple(log), fit=fit)
 
 
 def _nose_tip_on_geometry(mesh: Mesh, surface, positions, sources, template):
