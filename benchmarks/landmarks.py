@@ -1,6 +1,6 @@
 """Benchmark of the automatic landmark proposal (issue 7): error, confidence, time per target.
 
-    python benchmarks/landmarks.py            # ICT ground-truth cases + every shared target
+    python benchmarks/landmarks.py            # ICT ground-truth cases (+ held-out) + every shared target
     python benchmarks/landmarks.py --quick    # the quick ground-truth subset only
     python benchmarks/landmarks.py --cases remesh20k_B points_A --no-targets
     python benchmarks/landmarks.py --fit      # + registration with the proposal vs the truth
@@ -11,8 +11,9 @@ Ground truth: the registration benchmark's ICT identity cases (``benchmarks/grou
 re-meshed heads, noisy point clouds with outliers, other units, orientations, stretches),
 whose true 44 landmarks are the identity's vertices at the template's ICT landmark vertices;
 plus two partial clouds made here (the front half of a face only, and a face seen from one
-side); and every shared target with a hand-checked landmark file
-``tests/data/landmarks/<folder>.json``.
+side); then (unless ``--no-heldout`` or ``--quick``) the 12 held-out identities' cases, on which no
+default was chosen, summed up as their own group; and every shared target with a hand-checked
+landmark file ``tests/data/landmarks/<folder>.json``.
 
 Errors are distances to the true landmark as a fraction of the face size (the diagonal of
 the true 44 landmarks' bounding box). "flag-miss" counts landmarks worse than 10% of the face
@@ -132,6 +133,7 @@ def main(argv=None) -> int:
     parser.add_argument("--targets", nargs="*", help="shared target folders (default: all)")
     parser.add_argument("--no-targets", action="store_true", help="skip the shared targets")
     parser.add_argument("--no-cases", action="store_true", help="skip the ground-truth cases")
+    parser.add_argument("--no-heldout", action="store_true", help="skip the held-out identities' cases")
     parser.add_argument("--path", choices=tuple(PATHS), default="auto",
                         help="auto (detector + fit check + fallback, the default), detector (no fit), "
                              "geometry (the fallback alone)")
@@ -156,7 +158,7 @@ def main(argv=None) -> int:
           f"{'conf':>5s} {'time':>5s} {'views':>5s} {'fit':>5s}  path")
     print(f"{'':22s} {'':8s} {'':>6s} {'':>6s} {'':>6s} {'miss':>5s} {'ged':>5s} {'med':>5s} {'s':>5s} {'':>5s} {'score':>5s}")
     worst_lines, fit_lines = [], []
-    summary: dict[str, list] = {"human": [], "stylised": []}
+    summary: dict[str, list] = {"human": [], "held-out": [], "stylised": []}
     times = []
     misses = 0
 
@@ -185,11 +187,16 @@ def main(argv=None) -> int:
         import ground_truth
 
         wanted = args.cases
-        gt_names = [n for n in (wanted or ground_truth.case_names(args.quick)) if n in ground_truth.CASES]
+        known = {**ground_truth.CASES, **ground_truth.HELDOUT_CASES}
+        everything = ground_truth.case_names(args.quick, heldout=not (args.quick or args.no_heldout))
+        gt_names = [n for n in (wanted or everything) if n in known]
         for case in ground_truth.cases(template=template, names=gt_names):
-            proposal = record(case.name, case.kind, "human", case.mesh, case.true_landmarks, case.face_size)
+            group = "held-out" if case.name in ground_truth.HELDOUT_CASES else "human"
+            proposal = record(case.name, case.kind, group, case.mesh, case.true_landmarks, case.face_size)
             if proposal is not None and args.fit:
-                fit_lines.append(_correspondence_line(case, template, proposal))
+                line, ratios = _correspondence_line(case, template, proposal)
+                prefix = "heldout_" if group == "held-out" else ""
+                fit_lines.append((line, {prefix + key: value for key, value in ratios.items()}))
         if not args.quick:
             for case in partial_cloud_cases(template):
                 if wanted and case.name not in wanted:
@@ -212,7 +219,7 @@ def main(argv=None) -> int:
                 fit_lines.append(_fit_error_line(folder, mesh, template, proposal, truth_path, size))
 
     print()
-    for kind, goal in (("human", 0.02), ("stylised", 0.05)):
+    for kind, goal in (("human", 0.02), ("held-out", 0.02), ("stylised", 0.05)):
         if summary[kind]:
             medians = [float(np.median(e)) for e in summary[kind]]
             print(f"{kind}: median of medians {100 * np.median(medians):.2f}% (goal <= {100 * goal:.0f}%), "
@@ -228,7 +235,8 @@ def main(argv=None) -> int:
               "landmarks, % of the true face size; goal: auto within 10% of true (ratio <= 1.10)")
         print("\n".join(line for line, _ in fit_lines))
         for label, key in (("ground truth, correspondence", "correspondence"), ("ground truth, fit error", "gt_fit"),
-                           ("shared targets, fit error", "fit")):
+                           ("held-out, correspondence", "heldout_correspondence"),
+                           ("held-out, fit error", "heldout_gt_fit"), ("shared targets, fit error", "fit")):
             ratios = [r[key] for _, r in fit_lines if key in r]
             if ratios:
                 print(f"ratio auto/true, {label}: median {np.median(ratios):.2f}, max {max(ratios):.2f}, "
