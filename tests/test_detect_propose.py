@@ -98,10 +98,9 @@ def test_landmarks_lie_on_the_surface(new_identity):
     assert surface.distances(proposal.detection.positions).max() < 1e-6 * size
 
 
-def test_point_cloud_of_a_face(new_identity, template):
-    """A noisy point cloud of the head (no faces at all): splat rendering, snapping to points."""
-    from faceapp.pipeline.propose import propose_landmarks
-
+def _sampled_cloud(new_identity, template, strays: int = 0):
+    """40k points sampled uniformly on the new identity's head with 0.2% noise (of the face size),
+    ``strays`` of them replaced by points anywhere in its bounding box: (points (m, 3), true landmarks)."""
     head, vertices = new_identity
     rng = np.random.default_rng(5)
     tris = head.vertices[head.triangles]
@@ -112,12 +111,23 @@ def test_point_cloud_of_a_face(new_identity, template):
     truth = vertices[template.landmark_ict_vertices]
     size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
     points = np.einsum("mk,mkd->md", bary, tris[which]) + rng.normal(0, 0.002 * size, (len(which), 3))
+    if strays:
+        which = rng.choice(len(points), strays, replace=False)
+        points[which] = rng.uniform(points.min(axis=0), points.max(axis=0), (strays, 3))
+    return points, truth
+
+
+def test_point_cloud_of_a_face(new_identity, template):
+    """A noisy point cloud of the head (no faces at all): splat rendering, snapping to points."""
+    from faceapp.pipeline.propose import propose_landmarks
+
+    points, truth = _sampled_cloud(new_identity, template)
     cloud = Mesh.points(points)
     proposal = propose_landmarks(cloud)
     errors = _errors(proposal.positions, truth)
-    # measured: median 1.8%, max 5.7% of the face size
-    assert np.median(errors) < 0.03
-    assert errors.max() < 0.10
+    # measured: median 0.73%, max 1.44% of the face size (splats of the raw points: 1.8%, 5.7%)
+    assert np.median(errors) < 0.012
+    assert errors.max() < 0.03
     # every landmark is one of the cloud's points
     from scipy.spatial import cKDTree
 
@@ -143,18 +153,7 @@ def test_point_cloud_with_outliers_detector_alone(new_identity, template):
     splats (drawn from the raw points: median 1.57%, max 3.36% of face size)."""
     from faceapp.pipeline.propose import propose_landmarks
 
-    head, vertices = new_identity
-    rng = np.random.default_rng(5)
-    tris = head.vertices[head.triangles]
-    area = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
-    which = rng.choice(len(tris), 40_000, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.random(len(which))), rng.random(len(which))
-    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
-    truth = vertices[template.landmark_ict_vertices]
-    size = np.linalg.norm(truth.max(axis=0) - truth.min(axis=0))
-    points = np.einsum("mk,mkd->md", bary, tris[which]) + rng.normal(0, 0.002 * size, (len(which), 3))
-    strays = rng.choice(len(points), 800, replace=False)
-    points[strays] = rng.uniform(points.min(axis=0), points.max(axis=0), (800, 3))
+    points, truth = _sampled_cloud(new_identity, template, strays=800)
     proposal = propose_landmarks(Mesh.points(points), check=False)
     errors = _errors(proposal.positions, truth)
     # measured: median 1.14%, max 2.50% of the face size
