@@ -73,6 +73,19 @@ def test_surface_samples_are_deterministic_and_cover_every_triangle():
     assert len(a) >= 5000 * 0.9
 
 
+def test_point_cloud_normals_are_the_neighbourhoods_pca_normals_far_from_the_origin():
+    from faceapp.core.geometry import kd_tree, point_cloud_normals
+
+    rng = np.random.default_rng(4)
+    points = rng.normal(0, 1, (3000, 3)) * [1.0, 0.7, 0.05] + 1e4      # a noisy slab, far out
+    _, index = kd_tree(points).query(points, k=16)
+    local = points[np.asarray(index, dtype=np.int64)]
+    local -= local.mean(axis=1, keepdims=True)
+    reference = np.linalg.eigh(np.einsum("mki,mkj->mij", local, local))[1][:, :, 0]
+    ours = point_cloud_normals(points, 16, index)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", ours, reference)), 1.0, atol=1e-9)
+
+
 def test_point_cloud_index_estimates_normals_and_boundary():
     rng = np.random.default_rng(1)
     grid = np.stack(np.meshgrid(np.linspace(-1, 1, 60), np.linspace(-1, 1, 60)), -1).reshape(-1, 2)

@@ -330,7 +330,8 @@ class SurfaceIndex:
         p = self.vertices
         if index.shape[1] < 4:
             return np.zeros(len(p), bool)
-        offset = p[index[:, 1:]].mean(axis=1) - p
+        neighbours = index[:, 1:]
+        offset = np.stack([p[:, axis][neighbours].mean(axis=1) for axis in range(3)], axis=1) - p
         normal = self.vertex_normals
         offset -= np.einsum("ij,ij->i", offset, normal)[:, None] * normal
         spread = distance[:, 1:].mean(axis=1)
