@@ -146,6 +146,9 @@ def test_cleaned_cloud_drops_strays_and_flattens_noise():
     assert set(range(5000, 5020)).isdisjoint(kept) and len(kept) > 4950
     assert np.abs(points[:, 2]).std() < 0.3 * np.abs(noisy[:, 2]).std()
     assert np.abs(normals[:, 2]).min() > 0.95
+    repeated = np.repeat(noisy[:100], 20, axis=0)          # each point 20 times: no typical spacing
+    kept, points, normals = cleaned_cloud(repeated)
+    assert len(kept) == len(repeated) and np.isfinite(points).all() and np.isfinite(normals).all()
 
 
 def test_point_cloud_with_outliers_detector_alone(new_identity, template):

@@ -136,7 +136,9 @@ def cleaned_cloud(points, neighbours: int = 16, normal_neighbours: int = 32,
         return np.arange(len(p)), p.copy(), point_cloud_normals(p, k, None)
     distance, _ = kd_tree(p).query(p, k=neighbours + 1)
     reach = distance[:, neighbours]
-    kept = np.flatnonzero(reach <= isolation * np.median(reach))
+    typical = np.median(reach)
+    # (a cloud of mostly repeated points has no typical spacing: then none is called isolated)
+    kept = np.flatnonzero(reach <= isolation * typical) if typical > 0 else np.arange(len(p))
     q = p[kept]
     k = min(k, len(q))
     _, index = kd_tree(q).query(q, k=k)
