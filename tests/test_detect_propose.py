@@ -151,6 +151,26 @@ def test_cleaned_cloud_drops_strays_and_flattens_noise():
     assert len(kept) == len(repeated) and np.isfinite(points).all() and np.isfinite(normals).all()
 
 
+def test_front_triangulation_keeps_the_front_layer_and_leaves_holes_open():
+    from faceapp.core.geometry import front_triangulation
+
+    grid = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0)), -1).reshape(-1, 2)
+    hole = np.linalg.norm(grid - 20.0, axis=1) < 6.0
+    front = np.c_[grid[~hole], np.zeros((~hole).sum())]
+    back = np.c_[grid, np.full(len(grid), 10.0)]          # seen only through the hole
+    points = np.vstack([front, back])
+    visible, triangles = front_triangulation(points, np.full(len(points), 1.5), 2.0, 1.0)
+    n_front = len(front)
+    # the front layer, and behind the hole the back layer, not the back layer behind the front
+    assert set(range(n_front)) <= set(visible)
+    behind = visible[visible >= n_front] - n_front
+    assert np.all(np.linalg.norm(grid[behind] - 20.0, axis=1) < 7.5)
+    # no triangle joins the two layers across the hole's rim
+    layer = (visible >= n_front)[triangles]
+    assert np.all(layer.all(axis=1) | (~layer).all(axis=1))
+    assert len(triangles) > 1.8 * (n_front - 80)
+
+
 def test_point_cloud_with_outliers_detector_alone(new_identity, template):
     """A noisy cloud with 2% stray points, the detector alone: it reads the cleaned, smoothly shaded
     splats (drawn from the raw points: median 1.57%, max 3.36% of face size)."""

@@ -119,23 +119,39 @@ def test_fallback_on_a_stylised_head(target_file, template, repo_root):
     assert len(proposal.flagged) > 22          # a cartoon fitted by a human template: mostly "check"
 
 
-def test_a_detector_fooled_by_a_sparse_cloud_gives_way_to_the_geometric_fit(target_file, template, repo_root):
-    """old-man-max's 5k vertices as a point cloud: its splat renderings are coarse, and the best
-    "face" the detector finds fits the template badly; the geometric fit, far better, replaces it
-    (the detection's fit alone: median 81% of face size off)."""
+def _vertex_cloud_proposal(target_file, repo_root, template, folder):
+    """The proposal for a shared target's mesh vertices given as a point cloud, and its errors
+    against the target's hand-checked landmarks."""
     from faceapp.io.landmarks import read_landmarks
     from faceapp.io.meshes import load_mesh
     from faceapp.pipeline.propose import propose_landmarks
 
-    mesh = load_mesh(target_file("old-man-max")).mesh
-    truth = read_landmarks(repo_root / "tests" / "data" / "landmarks" / "old-man-max.json").as_array(
+    mesh = load_mesh(target_file(folder)).mesh
+    truth = read_landmarks(repo_root / "tests" / "data" / "landmarks" / f"{folder}.json").as_array(
         template.landmark_names)
     proposal = propose_landmarks(Mesh.points(mesh.vertices), template=template)
+    return proposal, _errors(proposal.positions, truth)
+
+
+def test_a_detector_fooled_by_a_cloud_gives_way_to_the_geometric_fit(target_file, template, repo_root):
+    """nefertiti's 50k vertices as a point cloud: the best "face" the detector finds on its
+    renderings fits the template badly; the geometric fit, far better, replaces it (the detection's
+    fit alone: median 135% of face size off)."""
+    proposal, errors = _vertex_cloud_proposal(target_file, repo_root, template, "nefertiti")
     assert any("replace the detection" in line for line in proposal.report)
     assert set(proposal.sources) == {"fit"}
-    errors = _errors(proposal.positions, truth)
-    # measured: median 3.0%, max 5.1% of the face size
-    assert np.median(errors) < 0.04
+    # measured: median 2.3% of the face size
+    assert np.median(errors) < 0.03
+    assert not np.any((errors > 0.10) & (proposal.confidence >= 0.5))
+
+
+def test_a_sparse_cloud_is_drawn_as_its_front_surface(target_file, template, repo_root):
+    """old-man-max's 5k vertices as a point cloud: splats that wide hide the eyes and lips (the
+    detector then found no face that fits: median 81%, or 3.0% by the geometric fit); the views'
+    triangulated front points show them (measured: median 2.3%, max 5.1% of the face size)."""
+    proposal, errors = _vertex_cloud_proposal(target_file, repo_root, template, "old-man-max")
+    assert "detector+fit" in proposal.sources
+    assert np.median(errors) < 0.026
     assert not np.any((errors > 0.10) & (proposal.confidence >= 0.5))
 
 

@@ -149,6 +149,42 @@ def cleaned_cloud(points, neighbours: int = 16, normal_neighbours: int = 32,
     return kept, q - offset[:, None] * plane_normals, point_cloud_normals(q, k, index)
 
 
+def front_triangulation(projected, reach, cell: float, depth_tolerance: float,
+                        edge_factor: float = 3.0) -> tuple[IntArray, IntArray]:
+    """A sparse cloud's surface as one view sees it: the Delaunay triangulation, in the image
+    plane, of the points at the front.
+
+    projected       : (m, 3) float  image x, y and depth of each point (any consistent units)
+    reach           : (m,) float    each point's local spacing (e.g. its 6th neighbour's distance)
+    cell            : image cells this wide hold the front depth (about two point spacings)
+    depth_tolerance : a point at most this far behind the nearest front depth of its cell and
+                      the 8 around it is at the front
+    edge_factor     : triangles with an edge longer than this times their corners' largest
+                      ``reach`` (in 3D, from the image x, y and depth) bridge a gap: dropped
+    returns         : ((v,) int the front points, (t, 3) int triangles indexing them)
+    """
+    from scipy.ndimage import minimum_filter
+    from scipy.spatial import Delaunay, QhullError
+
+    p = np.asarray(projected, dtype=np.float64)
+    cells = np.floor(p[:, :2] / cell).astype(np.int64)
+    cells -= cells.min(axis=0) - 1
+    front = np.full(cells.max(axis=0) + 2, np.inf)
+    np.minimum.at(front, (cells[:, 0], cells[:, 1]), p[:, 2])
+    front = minimum_filter(front, size=3, mode="constant", cval=np.inf)
+    visible = np.flatnonzero(p[:, 2] <= front[cells[:, 0], cells[:, 1]] + depth_tolerance)
+    if len(visible) < 3:
+        return visible, np.zeros((0, 3), np.int64)
+    try:
+        triangles = Delaunay(p[visible, :2]).simplices.astype(np.int64)
+    except QhullError:        # all on one line
+        return visible, np.zeros((0, 3), np.int64)
+    corners = p[visible][triangles]                                          # (t, 3, 3)
+    longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    limit = edge_factor * np.asarray(reach, dtype=np.float64)[visible][triangles].max(axis=1)
+    return visible, triangles[longest <= limit]
+
+
 def smallest_eigenvectors(matrices) -> FloatArray:
     """(m, 3) float: a unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix.
 

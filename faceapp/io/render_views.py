@@ -11,7 +11,10 @@ Point clouds are drawn as flat splats about three times the point spacing wide, 
 the points' normals (the file's, else PCA estimates), so they read as a closed, shaded surface.
 Stray outliers are left out and the noise across the surface is smoothed away first
 (:func:`faceapp.core.geometry.cleaned_cloud`): on a noisy cloud the detector otherwise reads the
-speckled shading and gaps, not the face (measured: the brows 4-7% of face size off).
+speckled shading and gaps, not the face (measured: the brows 4-7% of face size off). A cloud too
+sparse for the view (splats wider than :data:`FRONT_MESH_SPLATS` pixels) is drawn as the
+triangulation of its front points (:func:`faceapp.core.geometry.front_triangulation`) at their
+own positions.
 """
 
 from __future__ import annotations
@@ -23,6 +26,10 @@ from faceapp.core.mesh import Mesh
 
 SKIN_COLOR = (0.80, 0.68, 0.60)
 SPLAT_WIDTH = 3.2            # a cloud's splats, in point spacings (2: gaps show between random points)
+#: a view in which a cloud's splats would be wider than this many pixels (a sparse cloud, or one
+#: zoomed into) draws the triangulation of the cloud's front points instead (squares that large
+#: hide the eyes and lips)
+FRONT_MESH_SPLATS = 9.0
 # camera-light positions (camera coordinates: +z towards the viewer, +y up) and intensities
 _LIGHTS = (((0.5, 0.6, 1.0), 0.75), ((-0.7, -0.2, 1.0), 0.35))
 _AMBIENT = 0.15
@@ -114,6 +121,8 @@ class ViewRenderer:
             if len(drawn) > self.CLOUD_POINTS:     # more points than the views have pixels
                 drawn = np.sort(np.random.default_rng(0).choice(len(drawn), self.CLOUD_POINTS, replace=False))
             kept, self._vertices, self._normals = cleaned_cloud(mesh.vertices[drawn])
+            self._raw = np.asarray(mesh.vertices, dtype=np.float64)[drawn[kept]]   # for front meshes
+            self._reach = None
             if mesh.vertex_normals is not None:
                 self._normals = mesh.vertex_normal_estimate[drawn[kept]]
             self._elements = np.arange(len(kept))[:, None]
@@ -204,6 +213,39 @@ class ViewRenderer:
             self._actors["full"] = self._add(np.arange(len(self._elements)), self._spacing)
         return "full"
 
+    def _front_mesh(self, view: OrthoView) -> str | None:
+        """The level "front": the triangulated front of a cloud too sparse for ``view`` (None when
+        its splats are small enough, or nothing is at the front)."""
+        from faceapp.core.geometry import front_triangulation
+
+        if not self._points or SPLAT_WIDTH * self._spacing / view.pixel_size <= FRONT_MESH_SPLATS:
+            return None
+        if self._reach is None:
+            from scipy.spatial import cKDTree
+
+            k = min(7, len(self._raw))
+            self._reach = cKDTree(self._raw).query(self._raw, k=k)[0][:, k - 1]
+        camera = (self._raw - view.center) @ np.stack([view.right, view.up, view.forward], axis=1)
+        half = 0.5 * view.width * view.pixel_size + 2.0 * self._spacing
+        inside = np.flatnonzero((np.abs(camera[:, 0]) <= half) & (np.abs(camera[:, 1]) <= half))
+        visible, triangles = front_triangulation(camera[inside], self._reach[inside], 2.0 * self._spacing,
+                                                 8.0 * self._spacing)
+        if len(triangles) == 0:
+            return None
+        corners = camera[inside][visible][triangles]
+        away = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2] > 0
+        triangles[away] = triangles[away][:, [0, 2, 1]]              # wind them all to face the camera
+        cells = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
+        data = self._pv.PolyData(self._raw[inside][visible], cells).compute_normals(
+            cell_normals=False, point_normals=True, split_vertices=False, consistent_normals=False,
+            auto_orient_normals=False)
+        if "front" in self._actors:
+            self._plotter.remove_actor(self._actors.pop("front")[0])
+        actor = self._plotter.add_mesh(data, color=self._color, smooth_shading=True, ambient=_AMBIENT,
+                                       diffuse=0.85, specular=0.05)
+        self._actors["front"] = (actor, 0.0)
+        return "front"
+
     # ------------------------------------------------------------------ rendering
     def render(self, view: OrthoView) -> tuple[np.ndarray, np.ndarray]:
         """Render ``view``; returns ((size, size, 3) uint8 RGB, (size, size) float depth, NaN = empty)."""
@@ -212,7 +254,7 @@ class ViewRenderer:
         window = self._plotter.render_window
         if tuple(window.GetSize()) != (view.width, view.height):
             window.SetSize(view.width, view.height)
-        level = self._level_for(view)
+        level = self._front_mesh(view) or self._level_for(view)
         for name, (actor, _) in self._actors.items():
             actor.SetVisibility(name == level)
         actor, spacing = self._actors[level]

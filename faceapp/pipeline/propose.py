@@ -53,12 +53,13 @@ AUTO = "auto"
 #: 0.004-0.011 on human faces, 0.015-0.031 on cartoons, a sphere, a torus and wrong starts
 FAILED_SCORE = 0.05
 #: a fit to the detection scoring worse than this has the geometric fit tried too (measured:
-#: 0.004-0.012 on human faces, 0.015-0.032 on the stylised ones and a partial side scan, 0.018-0.049
-#: where the detector read a poor rendering of a sparse point cloud wrong), which replaces the
-#: detection when it scores at most GEOMETRY_BETTER times as much (those clouds: 0.16-0.43; stylised
-#: faces: 0.8-1.0, where the geometric fit's landmarks are far worse)
+#: 0.004-0.012 on human faces, 0.015-0.032 on the stylised ones and a partial side scan, 0.027-0.049
+#: where the detector read the renderings of a point cloud wrong), which replaces the detection
+#: when it scores at most GEOMETRY_BETTER times as much (those clouds, nefertiti's and brucewick's
+#: vertices: 0.16 and 0.53; the stylised faces and the side scan: 0.82-1.36, where the geometric
+#: fit's landmarks are far worse)
 DOUBTFUL_SCORE = 0.012
-GEOMETRY_BETTER = 0.5
+GEOMETRY_BETTER = 0.7
 #: refine_proposal: a landmark the user fixed pulls this many times a fully confident
 #: proposed one; the others pull with REFINE_OTHERS x confidence**2, so the corrected ones
 #: carry their neighbourhood along
