@@ -139,6 +139,8 @@ def test_a_detector_fooled_by_a_cloud_gives_way_to_the_geometric_fit(target_file
     fit alone: median 135% of face size off)."""
     proposal, errors = _vertex_cloud_proposal(target_file, repo_root, template, "nefertiti")
     assert any("replace the detection" in line for line in proposal.report)
+    assert proposal.detection_rejected and proposal.detection is None and proposal.method == "template-fit"
+    assert proposal.extras()["detection_rejected"] is True
     assert set(proposal.sources) == {"fit"}
     # measured: median 2.3% of the face size
     assert np.median(errors) < 0.03

@@ -84,6 +84,8 @@ class LandmarkProposal:
     report     : human-readable lines (views tried, scores, refinement, fit)
     fit        : the template fit the landmarks were read off or checked by, or None
     detector_positions : (44, 3) float the detector's own landmarks (None without a detection)
+    detection_rejected : a face was detected, but the template fitted it so badly that the
+                 geometric fit's landmarks replaced it (``detection`` is then None)
     """
 
     names: tuple[str, ...]
@@ -95,6 +97,7 @@ class LandmarkProposal:
     report: tuple[str, ...] = field(default=())
     fit: LandmarkFit | None = None
     detector_positions: np.ndarray | None = None
+    detection_rejected: bool = False
 
     def landmark_set(self):
         """The proposal as a :class:`faceapp.core.landmarks.LandmarkSet` (what the landmark file stores)."""
@@ -133,6 +136,8 @@ class LandmarkProposal:
             })
         if self.fit is not None:
             out["fit"] = {"start": self.fit.label, "score": round(float(self.fit.score), 6)}
+        if self.detection_rejected:
+            out["detection_rejected"] = True
         return out
 
 
@@ -256,7 +261,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
             raise NoFaceFoundError(f"{error}; and the template does not fit the geometry (fit score "
                                    f"{fit.score:.3f} > {FAILED_SCORE}): not a face?")
         log = (f"no detection: {error}", _fit_line(fit, time.perf_counter() - t0))
-        return _geometric_proposal(template, fit, None, start, log)
+        return _geometric_proposal(template, fit, start, log)
     log = tuple(detection.log)
     if not check:
         return LandmarkProposal(names=names, positions=detected, confidence=detected_confidence,
@@ -278,7 +283,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
             if geometric.score <= GEOMETRY_BETTER * fit.score:
                 log += (f"the geometric fit scores {geometric.score / fit.score:.2f} times the detection's: "
                         "its landmarks replace the detection's",)
-                return _geometric_proposal(template, geometric, detection, start, log)
+                return _geometric_proposal(template, geometric, start, log, rejected=True)
     positions, confidence, sources = combine_landmarks(detected, detected_confidence, fit)
     positions, sources = _nose_tip_on_geometry(mesh, surface, positions, sources, template)
     return LandmarkProposal(names=names, positions=positions, confidence=confidence, sources=sources,
@@ -293,11 +298,12 @@ def _geometric_fit(mesh: Mesh, surface, template) -> LandmarkFit:
     return geometric_landmark_fit(surface, mesh.vertices, None if mesh.is_points else mesh.triangles, template)
 
 
-def _geometric_proposal(template, fit: LandmarkFit, detection, start: float, log) -> "LandmarkProposal":
-    """The landmarks read off a geometric fit (source "fit"); ``detection`` the one it replaced, or None."""
+def _geometric_proposal(template, fit: LandmarkFit, start: float, log, rejected: bool = False) -> "LandmarkProposal":
+    """The landmarks read off a geometric fit (source "fit"); ``rejected``: it replaced a detection."""
     return LandmarkProposal(names=tuple(template.landmark_names), positions=fit.positions,
                             confidence=fit.confidence, sources=(SOURCE_FIT,) * len(fit.positions),
-                            detection=detection, seconds=time.perf_counter() - start, report=tuple(log), fit=fit)
+                            detection=None, seconds=time.perf_counter() - start, report=tuple(log), fit=fit,
+                            detection_rejected=rejected)
 
 
 def _nose_tip_on_geometry(mesh: Mesh, surface, positions, sources, template):

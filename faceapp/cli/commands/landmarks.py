@@ -60,7 +60,8 @@ def run(args) -> int:
         return 0
     counts = {s: proposal.sources.count(s) for s in dict.fromkeys(proposal.sources)}
     paths = ", ".join(f"{n} {s}" for s, n in counts.items())
-    detail = "no face detected" if proposal.detection is None else (
+    detail = ("the detected face fitted badly: the geometric fit's landmarks" if proposal.detection_rejected
+              else "no face detected") if proposal.detection is None else (
         f"{proposal.detection.views} views, face score {proposal.detection.estimate.observation.score:.2f}")
     print(f"{path}: {len(proposal.names)} landmarks ({paths}) in {proposal.seconds:.1f} s ({detail})")
     if flagged:
