@@ -216,15 +216,13 @@ class ViewRenderer:
     def _front_mesh(self, view: OrthoView) -> str | None:
         """The level "front": the triangulated front of a cloud too sparse for ``view`` (None when
         its splats are small enough, or nothing is at the front)."""
-        from faceapp.core.geometry import front_triangulation
+        from faceapp.core.geometry import front_triangulation, kd_tree
 
         if not self._points or SPLAT_WIDTH * self._spacing / view.pixel_size <= FRONT_MESH_SPLATS:
             return None
         if self._reach is None:
-            from scipy.spatial import cKDTree
-
             k = min(7, len(self._raw))
-            self._reach = cKDTree(self._raw).query(self._raw, k=k)[0][:, k - 1]
+            self._reach = kd_tree(self._raw).query(self._raw, k=k)[0].reshape(len(self._raw), k)[:, k - 1]
         camera = (self._raw - view.center) @ np.stack([view.right, view.up, view.forward], axis=1)
         half = 0.5 * view.width * view.pixel_size + 2.0 * self._spacing
         inside = np.flatnonzero((np.abs(camera[:, 0]) <= half) & (np.abs(camera[:, 1]) <= half))
