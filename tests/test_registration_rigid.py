@@ -127,6 +127,27 @@ def test_scaled_icp_and_affine_icp_align_a_surface(scale):
     assert np.abs(affine.apply(points) - truth.apply(points)).max() < 5e-3 * scale
 
 
+def test_landmark_weights_share_out_the_landmarks_weight_and_do_not_scale_it():
+    """Proposed landmarks, all weighed 0.1 (by their confidence), pull the global fits as hard as
+    placed ones; only their weights relative to each other count."""
+    vertices, faces = _sphere_patch()
+    index = SurfaceIndex(vertices * [1.0, 1.3, 1.0], faces)                 # the surface: stretched
+    used = np.unique(faces)
+    points = vertices[used]
+    normals = points / np.linalg.norm(points, axis=1, keepdims=True)
+    landmarks = points[::40]
+    target_landmarks = landmarks * [1.0, 1.3, 1.0] + 0.02                    # ... and the landmarks off it
+    start = Similarity(1.0, np.eye(3), np.zeros(3))
+    fits = {}
+    for label, weights in (("placed", None), ("proposed", np.full(len(landmarks), 0.1)),
+                           ("uneven", np.linspace(0.1, 1.0, len(landmarks)))):
+        fits[label] = affine_icp(points, normals, index, start, landmarks, target_landmarks, max_distance=0.3,
+                                 landmark_weights=weights)[0].apply(points)
+    # measured: 6e-6 (rounding through the ICP rounds); 0.024 when the weights scaled the share
+    np.testing.assert_allclose(fits["proposed"], fits["placed"], atol=1e-4)
+    assert np.abs(fits["uneven"] - fits["placed"]).max() > 1e-3            # measured 0.005
+
+
 def test_rest_placement_blends_from_similarity_to_affine_by_anisotropy():
     from faceapp.core.rigid import ANISOTROPIC_STRETCH, ISOTROPIC_STRETCH, adaptive_rest_fraction, blended_placement
 

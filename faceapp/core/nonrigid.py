@@ -119,6 +119,7 @@ class RegistrationOptions:
                          freedom, and stretched ones, which need it)
     max_stretch        : the affine map's stretches stay within [1/x, x] of the similarity's scale
     landmark_share     : rigid/affine stages: landmarks carry this times the surface pairs' weight
+                         in total, whatever their ``landmark_weights`` (those share it out)
     dense              : fit the dense level after the coarse one (False: coarse only)
     curvature_filter   : also drop matches whose Gaussian curvature disagrees (the paper's
                          "most resembling point"; measured neutral or worse, off by default)

@@ -372,13 +372,18 @@ def _icp(fit, points, normals, index, initial, landmark_source, landmark_target,
          iterations, max_angle_degrees, landmark_share, tolerance, landmark_weights=None):
     """Alternate closest points and ``fit(points, matches, kept, landmark weights, current)``.
 
-    landmark_weights : (k,) float relative weight of each landmark (1: full; None: all 1)
+    landmark_weights : (k,) float relative weight of each landmark (1: full; None: all 1). They
+                       share the landmarks' total weight out (``landmark_share`` times the surface
+                       pairs'), which they do not scale: proposed landmarks, weighed by their
+                       confidence, otherwise left the global fits to the surface and the
+                       similarity, and a stretched face's affine too weak (ADR 0003 round 8)
     """
     lm_s = as_finite_points(landmark_source, "template landmarks")
     lm_t = as_finite_points(landmark_target, "target landmarks")
     if lm_s.shape != lm_t.shape:
         raise ValueError("template and target landmarks differ in shape")
     relative = _weights(landmark_weights, len(lm_s), "landmark weights")
+    relative = relative / relative.mean()
     transform = initial
     used = 0
     for used in range(1, iterations + 1):
