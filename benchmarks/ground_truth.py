@@ -101,12 +101,13 @@ FACES = {"A": (11, 1.0), "B": (12, 1.0), "C": (13, 1.0), "D": (14, 1.0), "E": (1
 #: held-out identities (seeds 100..111, typical faces): no default was chosen on them; a change
 #: measured better on the cases of FACES is kept only if it holds here too
 HELDOUT_FACES = {f"H{k}": (100 + k, 1.0) for k in range(12)}
+ALL_FACES = {**FACES, **HELDOUT_FACES}
 
 
 @functools.lru_cache(maxsize=None)
 def face(name: str) -> Face:
     """The identity ``name`` (see :data:`FACES`): neutral + seeded weighted identity modes."""
-    seed, strength = {**FACES, **HELDOUT_FACES}[name]
+    seed, strength = ALL_FACES[name]
     neutral, modes = ict_model()
     rng = np.random.default_rng(seed)
     coefficients = np.clip(rng.normal(0.0, 1.0, ICT_IDENTITIES), -2.5, 2.5) * strength
@@ -212,6 +213,7 @@ HELDOUT_CASES = {
          (0.1, 1.0, 30.0)[k % 3] if k % 2 else 1.0, False, "held-out identity")
     for k in range(len(HELDOUT_FACES))
 }
+ALL_CASES = {**CASES, **HELDOUT_CASES}
 
 QUICK_CASES = ("remesh20k_B", "points_A", "stretch_y_A", "scale0.01_B_rot", "lmnoise_C")
 
@@ -219,6 +221,11 @@ QUICK_CASES = ("remesh20k_B", "points_A", "stretch_y_A", "scale0.01_B_rot", "lmn
 def case_names(quick: bool = False, heldout: bool = False) -> list[str]:
     """The cases' names: every case of :data:`CASES` (or the quick subset), then the held-out ones."""
     return list(QUICK_CASES if quick else CASES) + (list(HELDOUT_CASES) if heldout else [])
+
+
+def is_heldout(name: str) -> bool:
+    """Whether case ``name`` is one of the held-out identities' (:data:`HELDOUT_CASES`)."""
+    return name in HELDOUT_CASES
 
 
 def _linear(spec) -> np.ndarray:
@@ -247,7 +254,7 @@ def make_case(name: str, template=None) -> GroundTruthCase:
         from faceapp.io.template import load_template
 
         template = load_template()
-    face_name, geometry, linear_spec, scale, perturb, description = {**CASES, **HELDOUT_CASES}[name]
+    face_name, geometry, linear_spec, scale, perturb, description = ALL_CASES[name]
     identity = face(face_name)
     seed = sum(ord(c) for c in name)
     true_landmarks_ict = identity.vertices[np.asarray(template.landmark_ict_vertices)]
@@ -283,5 +290,5 @@ def cases(quick: bool = False, template=None, names=None):
 
 
 if __name__ == "__main__":
-    for name, spec in {**CASES, **HELDOUT_CASES}.items():
+    for name, spec in ALL_CASES.items():
         print(f"{name:24s} {spec[-1]}")

@@ -187,11 +187,10 @@ def main(argv=None) -> int:
         import ground_truth
 
         wanted = args.cases
-        known = {**ground_truth.CASES, **ground_truth.HELDOUT_CASES}
         everything = ground_truth.case_names(args.quick, heldout=not (args.quick or args.no_heldout))
-        gt_names = [n for n in (wanted or everything) if n in known]
+        gt_names = [n for n in (wanted or everything) if n in ground_truth.ALL_CASES]
         for case in ground_truth.cases(template=template, names=gt_names):
-            group = "held-out" if case.name in ground_truth.HELDOUT_CASES else "human"
+            group = "held-out" if ground_truth.is_heldout(case.name) else "human"
             proposal = record(case.name, case.kind, group, case.mesh, case.true_landmarks, case.face_size)
             if proposal is not None and args.fit:
                 line, ratios = _correspondence_line(case, template, proposal)

@@ -88,7 +88,7 @@ def _group(case) -> str:
     """The issue's goal group of a ground-truth case: "stretched", "clouds" or "meshes"."""
     if case.name.startswith("stretch"):
         return "stretched"
-    if case.name.startswith("heldout"):
+    if ground_truth.is_heldout(case.name):
         return "held-out"
     return "clouds" if case.kind == "points" else "meshes"
 

@@ -230,11 +230,12 @@ class ViewRenderer:
                                                  8.0 * self._spacing)
         if len(triangles) == 0:
             return None
-        corners = camera[inside][visible][triangles]
+        front = inside[visible]
+        corners = camera[front][triangles]
         away = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2] > 0
         triangles[away] = triangles[away][:, [0, 2, 1]]              # wind them all to face the camera
         cells = np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel()
-        data = self._pv.PolyData(self._raw[inside][visible], cells).compute_normals(
+        data = self._pv.PolyData(self._raw[front], cells).compute_normals(
             cell_normals=False, point_normals=True, split_vertices=False, consistent_normals=False,
             auto_orient_normals=False)
         if "front" in self._actors:
