@@ -17,6 +17,8 @@ from faceapp.core.mesh import Mesh
 
 ICT_NARROW_VERTICES = 6706
 ICT_NARROW_FACES = 6560
+ICT_HEAD_VERTICES = 11248     # face + head and neck
+ICT_HEAD_FACES = 11144
 #: identity coefficients of the test identities (ICT identity modes 0..9, as shipped)
 IDENTITY_SEED = 7
 IDENTITY_SPREAD = 1.5
@@ -53,6 +55,13 @@ def ict_identity(k: int) -> np.ndarray:
     coefficients = np.random.default_rng(IDENTITY_SEED + k).normal(0.0, IDENTITY_SPREAD, 10)
     modes = np.stack([ict_positions(f"identity{i:03d}") - neutral for i in range(10)])
     return neutral + np.einsum("k,knd->nd", coefficients, modes)
+
+
+def ict_head_part() -> Mesh:
+    """The ICT neutral's face and head-and-neck part (its other parts: eyes, mouth, lashes)."""
+    mesh = ict_neutral_mesh()
+    end = mesh.face_offsets[ICT_HEAD_FACES]
+    return Mesh(mesh.vertices[:ICT_HEAD_VERTICES], mesh.face_vertices[:end], mesh.face_offsets[:ICT_HEAD_FACES + 1])
 
 
 def ict_narrow_face() -> Mesh:
@@ -201,3 +210,20 @@ def ict_opening_sides(opening: str, template_level, radius: float | None = None)
     radius = (2.5 if opening == "mouth" else 1.2) if radius is None else radius
     return (np.flatnonzero((1.5 * d_up < d_low) & (d_up <= radius)),
             np.flatnonzero((1.5 * d_low < d_up) & (d_low <= radius)), corners)
+
+
+def with_seams(mesh: Mesh, island_of_face) -> tuple[Mesh, np.ndarray]:
+    """The mesh split along texture-like seams, as a glTF exporter writes it: every vertex
+    repeated once per island (``island_of_face`` (f,) int) whose polygons use it.
+    Returns (the split mesh, (N',) int the original vertex of each of its vertices)."""
+    island = np.repeat(np.asarray(island_of_face, dtype=np.int64), mesh.face_sizes)
+    keys, corners = np.unique(np.stack([mesh.face_vertices, island], axis=1), axis=0, return_inverse=True)
+    split = Mesh(mesh.vertices[keys[:, 0]], corners.ravel(), mesh.face_offsets)
+    return split, keys[:, 0]
+
+
+def quadrant_islands(mesh: Mesh, centre) -> np.ndarray:
+    """(f,) int: the quadrant (left/right x above/below ``centre`` (3,)) of every polygon's first
+    corner: seams down the face's midline and across it at the height of ``centre``."""
+    first = mesh.vertices[mesh.face_vertices[mesh.face_offsets[:-1]]] - np.asarray(centre, dtype=np.float64)
+    return (first[:, 0] > 0).astype(np.int64) * 2 + (first[:, 1] > 0)

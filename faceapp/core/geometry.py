@@ -225,6 +225,33 @@ def smallest_eigenvectors(matrices) -> FloatArray:
     return vectors
 
 
+def coincident_points(points, labels=None) -> tuple[IntArray, IntArray]:
+    """The distinct positions of ``points`` ((n, 3) float), in order of first appearance:
+    ((m,) int the first point at each position, (n,) int which of them every point is).
+
+    Exact equality (-0.0 and 0.0 are the same point): a file that repeats a vertex at a texture
+    seam or an STL's triangle corners repeat the same numbers. ``labels`` ((n,) int, optional):
+    points with different labels are never merged (e.g. the two rims of a cut).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3) + 0.0
+    n = len(p)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    keys = p if labels is None else np.column_stack([p, np.asarray(labels, dtype=np.float64).reshape(n)])
+    order = np.lexsort(keys.T[::-1])
+    ordered = keys[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    group = np.empty(n, dtype=np.int64)
+    group[order] = np.cumsum(new) - 1
+    first = np.full(int(new.sum()), n, dtype=np.int64)
+    np.minimum.at(first, group, np.arange(n))
+    by_appearance = np.argsort(first, kind="stable")
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[by_appearance] = np.arange(len(first))
+    return first[by_appearance], rank[group]
+
+
 def unique_pairs(pairs) -> tuple[IntArray, IntArray, IntArray]:
     """The distinct rows of ``pairs`` ((m, 2) int >= 0), sorted, with how often each occurs and
     which one every row is: ((e, 2) int, (e,) int, (m,) int).

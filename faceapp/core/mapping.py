@@ -145,6 +145,15 @@ class MovementMap:
         rows = np.flatnonzero(np.diff(self.weights.indptr) > 0)
         return rows, self.weights[rows]
 
+    def take(self, index) -> "MovementMap":
+        """The map for other target vertices, each one a copy of vertex ``index[p]`` of this map:
+        ((N',) int; e.g. a welded mesh's map given back per original vertex)."""
+        index = np.asarray(index, dtype=np.int64)
+        sides = {name: np.flatnonzero(np.isin(index, ids)) for name, ids in self.sides.items()}
+        return MovementMap(self.weights[index], self.triangles[index], self.barycentric[index],
+                           self.distances[index], self.landed[index], self.on_face[index], self.falloff[index],
+                           self.template_triangles, sides, self.face_size)
+
     def carry(self, attributes, fill=np.nan) -> FloatArray:
         """Per-vertex template attributes (colours, UVs) interpolated at every target vertex.
 

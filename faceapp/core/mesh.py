@@ -122,6 +122,59 @@ class Mesh:
             raise ValueError(f"expected {self.n_vertices} vertices, got {len(vertices)}")
         return replace(self, vertices=vertices, vertex_normals=None)
 
+    def welded(self, apart=None) -> tuple["Mesh", IntArray | None]:
+        """The mesh with its coincident vertices merged, and the merged vertex of every vertex.
+
+        A glTF file repeats every vertex on a texture seam or a hard edge (and an OBJ or PLY
+        exporter may too), which splits one surface into separate parts along the seams; code
+        that follows the surface (the movement map, the unfolding, normals, boundaries) works on
+        the welded mesh and gives the result back per original vertex: ``values[index]``.
+        Only seams are joined: vertices at one position whose edges also lie on each other's.
+        Parts that merely touch at a point (an eyeball at one vertex of its socket) stay apart.
+        The first vertex at a position stands for the others (its normal and colour are kept);
+        polygons keep their corners (UVs, normals) and order.
+
+        apart   : (n,) int, optional: vertices with different labels stay apart (a cut's rims)
+        returns : (welded Mesh, (n,) int index into its vertices), or (self, None) when no two
+                  vertices coincide (and for a point cloud: its points have no surface to join)
+        """
+        if apart is None:
+            return self._welded
+        return self._weld(apart)
+
+    @cached_property
+    def _welded(self) -> tuple["Mesh", IntArray | None]:
+        return self._weld(None)
+
+    def _weld(self, apart) -> tuple["Mesh", IntArray | None]:
+        from faceapp.core.geometry import coincident_points, unique_pairs
+
+        if self.is_points:
+            return self, None
+        first, index = coincident_points(self.vertices, apart)
+        if len(first) == self.n_vertices:
+            return self, None
+        n = self.n_vertices
+        # a seam: two polygon edges between the same two positions
+        edges = self.edges
+        joined = np.sort(index[edges], axis=1)
+        _, counts, which = unique_pairs(joined)
+        seam = (counts[which] > 1) & (joined[:, 0] != joined[:, 1])
+        on_seam = np.zeros(n, bool)
+        on_seam[edges[seam].ravel()] = True
+        if not on_seam.any():
+            return self, None
+        group = np.where(on_seam, index, len(first) + np.arange(n))
+        _, first_of_group, inverse = np.unique(group, return_index=True, return_inverse=True)
+        by_appearance = np.argsort(first_of_group, kind="stable")
+        rank = np.empty(len(by_appearance), dtype=np.int64)
+        rank[by_appearance] = np.arange(len(by_appearance))
+        first, index = first_of_group[by_appearance], rank[inverse.ravel()]
+        colors = None if self.colors is None else self.colors[first]
+        normals = None if self.vertex_normals is None else self.vertex_normals[first]
+        return replace(self, vertices=self.vertices[first], face_vertices=index[self.face_vertices],
+                       colors=colors, vertex_normals=normals), index
+
     # ------------------------------------------------------------------ counts and kind
     @property
     def n_vertices(self) -> int:

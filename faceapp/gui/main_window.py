@@ -1089,6 +1089,9 @@ class MainWindow(QMainWindow):
             self.statusBar().showMessage(f"Could not describe {target.path.name}: {error_text(error)}", 10000)
         for key in ("parts", "holes"):
             self.target_labels[key].setText(str(summary[key]) if summary is not None else "?")
+        repeated = summary.get("repeated_vertices", 0) if summary is not None else 0
+        self.target_labels["parts"].setToolTip(
+            f"Counted with the {repeated} vertices the file repeats (texture seams) joined" if repeated else "")
         if orientation is None:
             self.target_labels["facing"].setText("unknown")
             return

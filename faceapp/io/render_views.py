@@ -111,6 +111,7 @@ class ViewRenderer:
         self._camera = self._plotter.camera
         self._camera.parallel_projection = True
         self._points = mesh.is_points
+        mesh = mesh.welded()[0]     # a texture seam's repeated vertices would show as a crease
         self._vertices = mesh.vertices
         # a cloud is lit through its point normals; a mesh's actors get VTK's own normals
         self._normals = None

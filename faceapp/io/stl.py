@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from faceapp.core.geometry import coincident_points
 from faceapp.core.mesh import Mesh
 from faceapp.errors import EmptyMeshError, MeshFormatError, TruncatedMeshError
 from faceapp.io.memory import check_memory
@@ -37,20 +38,8 @@ def is_binary_stl(data: bytes) -> bool:
 def merge_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shared vertices of (t, 3, 3) triangle corners: ((n, 3) vertices in first-appearance order, (t, 3) indices)."""
     flat = corners.reshape(-1, 3) + 0.0  # -0.0 and 0.0 are the same point
-    if len(flat) == 0:
-        return flat, np.zeros((0, 3), np.int64)
-    order = np.lexsort(flat.T[::-1])
-    ordered = flat[order]
-    new = np.ones(len(flat), dtype=bool)
-    new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
-    inverse = np.empty(len(flat), dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    first = np.full(int(new.sum()), len(flat), dtype=np.int64)
-    np.minimum.at(first, inverse, np.arange(len(flat)))
-    by_appearance = np.argsort(first, kind="stable")
-    rank = np.empty(len(first), dtype=np.int64)
-    rank[by_appearance] = np.arange(len(first))
-    return flat[first[by_appearance]], rank[inverse].reshape(-1, 3)
+    first, inverse = coincident_points(flat)
+    return flat[first], inverse.reshape(-1, 3)
 
 
 def _binary_corners(data: bytes, path) -> tuple[np.ndarray, list[str]]:

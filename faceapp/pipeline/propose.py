@@ -231,6 +231,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     start = time.perf_counter()
     if mesh.n_vertices < 3:
         raise NoFaceFoundError(f"the target has {mesh.n_vertices} vertices: nothing to detect a face on")
+    mesh = mesh.welded()[0]     # the landmarks are positions: a texture seam's repeated vertices do not count
     if fallback not in (None, "fit") and not callable(fallback):
         raise ValueError(f"fallback must be 'fit', None or a callable, got {fallback!r}")
     if surface is None:

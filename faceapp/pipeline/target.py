@@ -32,9 +32,13 @@ def load_target(path) -> Target:
 
 
 def target_summary(target: Target) -> dict:
-    """A JSON-ready description of the target: file, kind, counts, parts, holes, bounding box."""
+    """A JSON-ready description of the target: file, kind, counts, parts, holes, bounding box.
+
+    Parts and holes are those of the surface: vertices the file repeats at one position (a glTF's
+    texture seams) are joined first and counted as ``repeated_vertices``."""
     mesh = target.mesh
     bounds = mesh.bounds
+    surface = mesh.welded()[0]
     return {
         "file": target.path.name,
         "format": target.format,
@@ -42,8 +46,9 @@ def target_summary(target: Target) -> dict:
         "vertices": mesh.n_vertices,
         "faces": mesh.n_faces,
         "triangles": int(len(mesh.triangles)),
-        "parts": mesh.n_components,
-        "holes": mesh.n_holes,
+        "parts": surface.n_components,
+        "holes": surface.n_holes,
+        "repeated_vertices": mesh.n_vertices - surface.n_vertices,
         "bounds": {"min": [float(v) for v in bounds[0]], "max": [float(v) for v in bounds[1]]},
         "diagonal": mesh.diagonal,
         "warnings": list(target.warnings),

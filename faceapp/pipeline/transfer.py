@@ -108,6 +108,8 @@ class TargetTransfer:
     expression      : {"scale": "face" | "absolute", "units", "factor", "face_scale"}
     fused           : {opening: (edges, coverage)} of :func:`fused_openings` (a fused mouth or lid
                       is one surface: opening shapes only stretch it); {} for a point cloud
+    weld            : the :class:`WeldedTarget` the map and the unfolding worked on when the target
+                      repeats vertices (texture seams), else None
     """
 
     method: str
@@ -122,6 +124,7 @@ class TargetTransfer:
     transfer: object = None
     expression: dict = field(default_factory=dict)
     fused: dict = field(default_factory=dict)
+    weld: "WeldedTarget | None" = None
 
     @property
     def fused_opening_names(self) -> tuple[str, ...]:
@@ -173,13 +176,33 @@ class TargetTransfer:
                 return self.movement.apply(deltas)
             source = np.asarray(source_frame, dtype=np.float64)[None]
             deltas, _ = unfold_shapes(deltas[None], names, self.conformed, template, source)
-            mapped = self.movement.apply(deltas, dtype=np.float32)
-            if target is not None and not target.is_points:
-                mapped, _ = unfold_target(target, mapped, self.movement, self.conformed, deltas,
-                                          template.level(LEVEL).triangles, names)
-            return mapped[0]
+            if target is None or target.is_points:
+                return self.movement.apply(deltas, dtype=np.float32)[0]
+            surface, movement = (target, self.movement) if self.weld is None else (self.weld.mesh, self.weld.movement)
+            mapped = movement.apply(deltas, dtype=np.float32)
+            mapped, _ = unfold_target(surface, mapped, movement, self.conformed, deltas,
+                                      template.level(LEVEL).triangles, names)
+            return (mapped if self.weld is None else self.weld.expand(mapped))[0]
 
         return transfer_frame
+
+
+@dataclass(frozen=True, eq=False)
+class WeldedTarget:
+    """A target whose coincident vertices were merged for the mapping (:meth:`Mesh.welded`).
+
+    mesh     : the welded mesh (M vertices)
+    movement : the movement map of its vertices (M rows)
+    index    : (N,) int  the welded vertex of every target vertex
+    """
+
+    mesh: Mesh
+    movement: object
+    index: np.ndarray
+
+    def expand(self, deltas) -> np.ndarray:
+        """(k, N, 3): per-welded-vertex deltas (k, M, 3) given to every target vertex."""
+        return np.take(deltas, self.index, axis=1)
 
 
 def folds_totals(quality: dict) -> tuple[int, int]:
@@ -227,8 +250,13 @@ def opening_motion(template) -> dict:
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
                        close_lids: bool = True, unfold: bool = True, expression_scale: str = "face", units=None,
-                       cancel=None, target_sides=None) -> TargetTransfer:
+                       cancel=None, target_sides=None, apart=None) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
+
+    The mapping and the target's unfolding run on the target with its coincident vertices
+    merged (a glTF's texture seams; :meth:`Mesh.welded`), so a seam cannot tear: both copies of
+    a vertex move alike; a cut's two rims stay apart (``apart``).
+    The deltas are given back in the target's own vertex order.
 
     target      : the user's target mesh or point cloud (its own topology and order)
     conformed   : (n, 3) float the conformed dense template (registration result, target frame)
@@ -242,6 +270,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     units       : the target's length unit (:func:`unit_length`), needed by "absolute"
     cancel      : ``cancel() -> bool``, polled between the steps (raises faceapp.errors.Cancelled)
     target_sides : lip/lid sides known from a cut (:class:`OpeningCut` ``sides``)
+    apart       : (N,) int: coincident vertices with different labels are not welded (a cut's
+                  :attr:`OpeningCut.rims`); default with ``target_sides``: the side of each vertex
     """
     from faceapp.core.mapping import mesh_movement_map
     from faceapp.core.transfer import prepare_transfer
@@ -266,24 +296,33 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     t1 = time.perf_counter()
     _check_cancelled(cancel)
     check_transfer_memory(len(names), target.n_vertices)
-    movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
+    surface, welded_index = target.welded(_side_labels(target_sides, target.n_vertices) if apart is None else apart)
+    if welded_index is not None and target_sides:
+        target_sides = {name: np.unique(welded_index[np.asarray(ids, dtype=np.int64)])
+                        for name, ids in target_sides.items()}
+    movement = mesh_movement_map(surface, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
                                  target_sides=target_sides,
                                  opening_motion=opening_motion(template) if target_sides else None)
     target_deltas = movement.apply(template_deltas, dtype=np.float32)
-    fused = fused_openings(target, movement, conformed, template, face_size)
+    fused = fused_openings(surface, movement, conformed, template, face_size)
     t_target = time.perf_counter()
     if unfold and not target.is_points:
         _check_cancelled(cancel)
-        target_deltas, folds["target"] = unfold_target(target, target_deltas, movement, conformed, template_deltas,
+        target_deltas, folds["target"] = unfold_target(surface, target_deltas, movement, conformed, template_deltas,
                                                        lvl.triangles, names)
+    weld = None
+    if welded_index is not None:
+        weld = WeldedTarget(surface, movement, welded_index)
+        target_deltas = weld.expand(target_deltas)
+        movement = movement.take(welded_index)
     t2 = time.perf_counter()
     expression = {"scale": expression_scale, "units": None if units is None else units,
                   "factor": transfer.deviation_scale, "face_scale": transfer.similarity.scale}
     result = TargetTransfer(method, names, kinds, template_deltas.astype(np.float32), target_deltas, movement,
                             conformed, timings_s={"transfer": t_unfold - t0, "mapping": t_target - t1,
                                                   **({"unfold": t1 - t_unfold + t2 - t_target} if unfold else {})},
-                            transfer=transfer, expression=expression, fused=fused)
+                            transfer=transfer, expression=expression, fused=fused, weld=weld)
     if quality:
         _check_cancelled(cancel)
         report = quality_report(target, conformed, template, result, face_size)
@@ -294,6 +333,17 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     if folds:
         result.quality["folds_removed"] = folds
     return result
+
+
+def _side_labels(target_sides, n_vertices: int) -> np.ndarray | None:
+    """(N,) int: which of ``target_sides`` each vertex is on (0: none), or None without sides:
+    coincident vertices of different sides (a cut's rims) are not welded back together."""
+    if not target_sides:
+        return None
+    labels = np.zeros(n_vertices, np.int64)
+    for label, name in enumerate(sorted(target_sides), start=1):
+        labels[np.asarray(target_sides[name], dtype=np.int64)] = label
+    return labels
 
 
 #: folds within this many template triangle rings of a source shape's own fold are left be
@@ -658,6 +708,14 @@ class OpeningCut:
     copied_from: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
+    def rims(self) -> np.ndarray | None:
+        """(N + c,) int: 1 for the copies, 0 for the target's own vertices (the two rims of the cut
+        lie on each other and must never be welded back), or None when nothing was cut."""
+        if len(self.copied_from) == 0:
+            return None
+        return (np.arange(self.mesh.n_vertices) >= self.mesh.n_vertices - len(self.copied_from)).astype(np.int64)
+
+    @property
     def vertex_source(self) -> np.ndarray:
         """(N + c,) int: the target vertex of every vertex of the cut mesh (per-vertex values of
         the target, e.g. its fitting errors, shown on the cut mesh are ``values[vertex_source]``)."""
@@ -697,9 +755,12 @@ def cut_target_openings(target: Mesh, conformed, template, *, face_size: float, 
         return OpeningCut(target, {})
     lvl = template.level(LEVEL)
     conformed = np.asarray(conformed, dtype=np.float64)
-    movement = mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
+    surface, welded_index = target.welded()
+    movement = mesh_movement_map(surface, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
                                  template_neutral=lvl.neutral,
                                  face_size=face_size, options=mapping_options)
+    if welded_index is not None:        # the sides of a seam's copies decided together
+        movement = movement.take(welded_index)
     fv = target.face_vertices.copy()
     face_of_corner = np.repeat(np.arange(target.n_faces), target.face_sizes)
     copies = []
@@ -779,7 +840,7 @@ def transfer_to_opened_target(target: Mesh, conformed, template, *, face_size: f
     opened = (cut_target_openings(target, conformed, template, face_size=face_size) if cut_openings
               else OpeningCut(target, {}))
     transfer = transfer_to_target(opened.mesh, conformed, template, face_size=face_size,
-                                  target_sides=opened.sides or None, **transfer_options)
+                                  target_sides=opened.sides or None, apart=opened.rims, **transfer_options)
     return transfer, opened
 
 

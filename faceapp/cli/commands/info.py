@@ -99,7 +99,9 @@ def _print_target(summary: dict) -> None:
         print(f"  {summary['vertices']} points")
     else:
         print(f"  {summary['vertices']} vertices, {summary['faces']} faces ({summary['triangles']} triangles), "
-              f"{summary['parts']} part(s), {summary['holes']} hole(s)")
+              f"{summary['parts']} part(s), {summary['holes']} hole(s)"
+              + (f" (joined at {summary['repeated_vertices']} repeated vertices: texture seams)"
+                 if summary.get("repeated_vertices") else ""))
     bounds = summary["bounds"]
     size = " x ".join(f"{v:.4g}" for v in summary["size"])
     print(f"  bounding box {_vector(bounds['min'])} .. {_vector(bounds['max'])}, size {size} "
