@@ -352,3 +352,35 @@ def test_each_opening_is_told_by_the_shape_that_moves_one_of_its_sides(template)
             beside = np.flatnonzero((np.asarray(lvl.triangles) == middle).any(axis=1))
             beside = beside[np.isin(beside, wide[f"{opening}_{side}"])]
             assert len(beside) and np.isin(beside, moving[f"{opening}_{side}"]).all(), (opening, side)
+
+
+@pytest.mark.slow
+def test_a_scan_with_seams_is_cut_open_like_the_scan_without(template, male_head):
+    """The male-head scan split along seams down its midline and across its mouth (as a glTF
+    exporter writes it): its fused mouth is cut open, the cut's two rims part under jawOpen, and
+    the two copies of every seam vertex move alike in every shape."""
+    from faceapp.pipeline.transfer import transfer_to_opened_target
+    from transfer_cases import quadrant_islands, with_seams
+
+    mesh, conformed, size = male_head
+    mouth = template_point(template, conformed, "lip_upper_mid")
+    seamed, original = with_seams(mesh, quadrant_islands(mesh, mouth))
+    assert seamed.n_components == 4
+    result, opened = transfer_to_opened_target(seamed, conformed, template, face_size=size, cut_openings=True,
+                                               aus=False, quality=False)
+    assert opened.info["mouth"]["cut_vertices"] >= 10
+    n = seamed.n_vertices
+    jaw = result.delta("jawOpen")
+    parting = np.linalg.norm(jaw[n:] - jaw[opened.copied_from], axis=1)
+    assert np.median(parting) > 0.3 * np.linalg.norm(jaw, axis=1).max()
+    groups = [np.flatnonzero(original == v) for v in np.unique(original[np.bincount(original)[original] > 1])]
+    seam_gap = max(float(np.ptp(result.target_deltas[:, g], axis=1).max()) for g in groups)
+    assert seam_gap <= 1e-6 * size
+
+
+def template_point(template, conformed, name: str) -> np.ndarray:
+    """(3,) float: a template landmark on the conformed dense template."""
+    level = template.dense
+    k = list(template.landmark_names).index(name)
+    corners = level.triangles[level.landmark_triangles[k]]
+    return np.asarray(level.landmark_barycentric[k]) @ np.asarray(conformed)[corners]
