@@ -52,6 +52,10 @@ def test_welding_joins_seams_but_not_parts_touching_at_a_point():
     assert np.array_equal(welded.vertices[index], mesh.vertices)               # every vertex keeps its place
     assert np.array_equal(index[:split.n_vertices], index[np.searchsorted(original, original)])
     assert welded.n_faces == mesh.n_faces and welded.n_holes == 2               # the grid's rim and the triangle's
+    # a shell glued onto inner edges of the grid (as ICT's eye shells onto the lids) is no seam
+    shell = np.array([[1.0, 1.0, 0.0], [1.0, 2.0, 0.0], [1.0, 2.0, -1.0], [1.0, 1.0, -1.0]])
+    glued = Mesh.from_polygons(np.vstack([vertices, shell]), [list(q) for q in quads] + [[16, 17, 18, 19]])
+    assert glued.n_components == 2 and glued.welded() == (glued, None)
     # labels keep coincident vertices apart (a cut's rims); nothing to weld: the mesh itself
     assert mesh.welded(np.arange(mesh.n_vertices))[1] is None
     assert grid.welded() == (grid, None)
@@ -86,7 +90,8 @@ def test_expressions_move_both_sides_of_a_seam_alike(template):
 @pytest.mark.slow
 def test_faceapp_run_on_a_glb_with_seams(tmp_path, template):
     """The user's way: a glTF binary with split vertices (written by trimesh), `faceapp info`
-    and `faceapp run`: one part, and no seam opens in any exported shape."""
+    and `faceapp run`: one part, no seam opens in any exported shape, and every shape is the
+    one the same face without seams gets, vertex for vertex (registration included)."""
     import trimesh
 
     from faceapp.cli.main import main
@@ -105,6 +110,11 @@ def test_faceapp_run_on_a_glb_with_seams(tmp_path, template):
     assert main(["info", str(target), "--json"]) == 0
     out = tmp_path / "run"
     assert main(["run", str(target), "--landmarks", str(landmarks), "--out", str(out), "--export", "shapes"]) == 0
+    plain_target = tmp_path / "plain.glb"
+    trimesh.Trimesh(face.vertices, face.triangles, process=False).export(plain_target)
+    plain_out = tmp_path / "plain"
+    assert main(["run", str(plain_target), "--landmarks", str(landmarks), "--out", str(plain_out),
+                 "--export", "shapes"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["target"]["parts"] == 1 and report["target"]["repeated_vertices"] == seamed.n_vertices - face.n_vertices
     neutral = load_mesh(target).mesh.vertices
@@ -115,6 +125,8 @@ def test_faceapp_run_on_a_glb_with_seams(tmp_path, template):
         assert np.abs(moved - neutral).max() > 0.01 * size_of(neutral)
         gap = max(float(np.ptp(moved[g], axis=0).max()) for g in groups)
         assert gap <= 1e-6 * size_of(neutral), name
+        plain = load_mesh(plain_out / "shapes" / f"{name}.ply").mesh.vertices
+        assert np.abs(moved - plain[original]).max() <= 1e-5 * size_of(neutral), name
 
 
 def size_of(points) -> float:

@@ -287,7 +287,10 @@ class SurfaceIndex:
 
     @classmethod
     def from_mesh(cls, mesh, **options) -> "SurfaceIndex":
-        """The index of a :class:`faceapp.core.mesh.Mesh` (its triangulation, or its points)."""
+        """The index of a :class:`faceapp.core.mesh.Mesh` (its triangulation, or its points);
+        a mesh's texture seams are joined first (:meth:`~faceapp.core.mesh.Mesh.welded`), so they
+        are neither boundaries that drop matches nor creases of the normals."""
+        mesh = mesh.welded()[0]
         normals = mesh.vertex_normals if mesh.is_points else None
         triangles = None if mesh.is_points else mesh.triangles
         return cls(mesh.vertices, triangles, normals, **options)

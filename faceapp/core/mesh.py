@@ -129,8 +129,10 @@ class Mesh:
         exporter may too), which splits one surface into separate parts along the seams; code
         that follows the surface (the movement map, the unfolding, normals, boundaries) works on
         the welded mesh and gives the result back per original vertex: ``values[index]``.
-        Only seams are joined: vertices at one position whose edges also lie on each other's.
-        Parts that merely touch at a point (an eyeball at one vertex of its socket) stay apart.
+        Only seams are joined: two boundary edges lying on each other, with no other polygon edge
+        there, as a texture seam splits an edge of one surface. Parts that merely touch at a point
+        (an eyeball at one vertex of its socket), or a shell glued onto a surface's inner edges
+        (ICT's eye shells along the lids), stay apart.
         The first vertex at a position stands for the others (its normal and colour are kept);
         polygons keep their corners (UVs, normals) and order.
 
@@ -155,11 +157,15 @@ class Mesh:
         if len(first) == self.n_vertices:
             return self, None
         n = self.n_vertices
-        # a seam: two polygon edges between the same two positions
-        edges = self.edges
+        # a seam splits an edge of the surface in two: two boundary edges between the same two
+        # positions and no other polygon edge there (a shell glued onto inner edges is no seam)
+        edges, uses = self._edge_counts
         joined = np.sort(index[edges], axis=1)
-        _, counts, which = unique_pairs(joined)
-        seam = (counts[which] > 1) & (joined[:, 0] != joined[:, 1])
+        keys, _, which = unique_pairs(joined)
+        rim = uses == 1
+        rims_at = np.bincount(which, weights=rim, minlength=len(keys))
+        inner_at = np.bincount(which, weights=~rim, minlength=len(keys))
+        seam = rim & (rims_at[which] == 2) & (inner_at[which] == 0) & (joined[:, 0] != joined[:, 1])
         on_seam = np.zeros(n, bool)
         on_seam[edges[seam].ravel()] = True
         if not on_seam.any():
