@@ -338,3 +338,22 @@ def test_every_numeric_fit_parameter_edits_its_option_and_resets(window, qtbot):
         assert panel.numbers[name].value() == pytest.approx(getattr(defaults, name))
     with DialogAnswer(QMessageBox.StandardButton.Discard):
         window.close()
+
+
+def test_a_glb_with_texture_seams_reads_as_one_part(window, qtbot, tmp_path):
+    """A glTF binary that repeats its vertices along seams: the Target panel counts the
+    surface's one part, and says how many repeated vertices it joined."""
+    import trimesh
+
+    from transfer_cases import ict_head_part, quadrant_islands, with_seams
+
+    face = ict_head_part()
+    seamed, original = with_seams(face, quadrant_islands(face, face.vertices.mean(axis=0)))
+    path = tmp_path / "seamed.glb"
+    trimesh.Trimesh(seamed.vertices, seamed.triangles, process=False).export(path)
+    assert window.open_file(path)
+    assert window.target.mesh.n_vertices == seamed.n_vertices and window.target.mesh.n_components > 1
+    qtbot.waitUntil(lambda: window.target_labels["parts"].text() not in ("...", ""), timeout=60000)
+    assert window.target_labels["parts"].text() == "1"
+    repeated = seamed.n_vertices - face.n_vertices
+    assert f"{repeated} vertices the file repeats" in window.target_labels["parts"].toolTip()
