@@ -262,3 +262,28 @@ def test_a_bust_chest_far_below_the_face_is_no_target_to_template_error(template
     errors, interior = metrics.target_to_template_errors(mesh.vertices, reg.result.dense, template.dense.triangles)
     assert np.count_nonzero(interior & (errors > 0.5 * size)) > 100
     assert np.array_equal(reg.target_covered, interior & (errors <= reach))
+
+
+@pytest.mark.slow
+def test_a_head_with_eyes_teeth_and_lashes_is_fitted_to_its_skin(template):
+    """ICT's whole head (56 parts: eyeballs, teeth, gums, tongue, lashes, the shells over the
+    eyes) with its exact landmarks: the fit is refitted to the skin alone and lands where the
+    head part alone does (measured p95 0.146% / 0.143% of face size; the first pass, pulled
+    by the lashes and shells at the lids, 0.78%)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from transfer_cases import ict_head_part, ict_neutral_mesh
+
+    whole, head = ict_neutral_mesh(), ict_head_part()
+    landmarks = LandmarkSet(tuple(template.landmark_names), whole.vertices[template.landmark_ict_vertices])
+    size = float(np.linalg.norm(np.ptp(landmarks.positions, axis=0)))
+    truth = np.asarray(template.dense.neutral)
+    fits = {}
+    for label, mesh in (("whole", whole), ("head", head)):
+        registration = run_registration(mesh, landmarks, template=template)
+        errors = metrics.correspondence_errors(registration.result.dense, truth) / size
+        fits[label] = (float(np.percentile(errors, 95)), registration.report)
+    left_out = fits["whole"][1]["registration"]["parts_left_out"]
+    assert left_out["parts"] >= 40 and left_out["vertices"] >= 12000     # the eyeballs alone have 3140
+    assert fits["head"][1]["registration"]["parts_left_out"] is None         # one part: one fit
+    assert fits["whole"][1]["timings_s"]["first_pass"] > 0
+    assert fits["whole"][0] <= 1.1 * fits["head"][0] + 1e-4 and fits["whole"][0] < 0.003

@@ -621,6 +621,49 @@ def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float 
     return out
 
 
+#: :func:`accessory_parts`: a part with less than this fraction of the largest part's area is small
+SMALL_PART_AREA = 0.05
+#: :func:`accessory_parts`: within this distance of an eye or mouth opening's loop (fraction of
+#: the face size), a vertex is at the opening
+OPENING_REACH = 0.04
+
+
+def accessory_parts(mesh, conformed, level, face_size: float, options: MappingOptions | None = None) -> BoolArray:
+    """(N,) bool: the vertices of a mesh's separate parts that are not the face's skin.
+
+    Those are the parts the movement map keeps still (mostly off the face: eyeballs, teeth, a
+    tongue) and the small parts (under :data:`SMALL_PART_AREA` of the largest part's area) lying
+    mostly at an eye or mouth opening (within :data:`OPENING_REACH` of its loop: eyelashes, the
+    shells over the eyes). Other small parts (a separately modelled nose, ears, brow cards) count
+    as skin. The largest part always does.
+
+    mesh      : faceapp.core.mesh.Mesh (its seams welded: :meth:`Mesh.welded`), N vertices
+    conformed : (n, 3) float the conformed template of ``level`` (a registration's ``dense``)
+    level     : the template level (triangles, neutral, opening_sides)
+    """
+    from scipy.spatial import cKDTree
+
+    from faceapp.core.geometry import triangle_areas
+
+    options = options or MappingOptions()
+    components = mesh.components
+    labels, part = np.unique(components, return_inverse=True)
+    out = np.zeros(mesh.n_vertices, bool)
+    if mesh.is_points or len(labels) == 1:
+        return out
+    movement = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
+                                 template_neutral=level.neutral, face_size=face_size, options=options)
+    out = _still_parts(components, movement.on_face, options.follow_fraction)
+    triangles = mesh.triangles
+    area = np.bincount(part[triangles[:, 0]], weights=triangle_areas(mesh.vertices, triangles), minlength=len(labels))
+    loops = np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in level.opening_sides.values()]))
+    reach, _ = cKDTree(np.asarray(conformed, dtype=np.float64)[loops]).query(mesh.vertices)
+    at_opening = np.bincount(part, weights=reach <= OPENING_REACH * face_size, minlength=len(labels))
+    small_at_opening = (area < SMALL_PART_AREA * area.max()) & (at_opening >= 0.5 * np.bincount(part))
+    small_at_opening[np.argmax(area)] = False
+    return out | small_at_opening[part]
+
+
 def _still_parts(components: IntArray, on_face: BoolArray, follow_fraction: float) -> BoolArray:
     """(N,) bool: vertices of parts that do not follow the face."""
     labels, inverse = np.unique(components, return_inverse=True)

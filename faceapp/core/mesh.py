@@ -122,6 +122,18 @@ class Mesh:
             raise ValueError(f"expected {self.n_vertices} vertices, got {len(vertices)}")
         return replace(self, vertices=vertices, vertex_normals=None)
 
+    def with_faces(self, keep) -> "Mesh":
+        """The mesh with only the polygons ``keep`` ((f,) bool), all its vertices kept (in order);
+        per-corner and per-face attributes go with their polygons."""
+        keep = np.asarray(keep, dtype=bool).reshape(self.n_faces)
+        corners = np.repeat(keep, self.face_sizes)
+        offsets = np.concatenate([[0], np.cumsum(self.face_sizes[keep])])
+        per_corner = {name: getattr(self, name)[corners] for name in ("face_uvs", "face_normals")
+                      if getattr(self, name) is not None}
+        per_face = {name: getattr(self, name)[keep] for name in ("face_groups", "face_materials")
+                    if getattr(self, name) is not None}
+        return replace(self, face_vertices=self.face_vertices[corners], face_offsets=offsets, **per_corner, **per_face)
+
     def welded(self, apart=None) -> tuple["Mesh", IntArray | None]:
         """The mesh with its coincident vertices merged, and the merged vertex of every vertex.
 

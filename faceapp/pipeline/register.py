@@ -229,6 +229,14 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor,
                                               options.proposed_landmark_weight, [n in by_user for n in names])
     result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
+    first_pass = None
+    skin = None if mesh.is_points else skin_surface(mesh, result.dense, template, result.face_size)
+    if skin is not None:        # fit again to the skin alone: lashes, eyeballs, teeth left out
+        t0 = time.perf_counter()
+        first_pass = dict(result.timings_s)
+        index = SurfaceIndex.from_mesh(skin.mesh)
+        index_seconds += time.perf_counter() - t0
+        result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
 
     t0 = time.perf_counter()
     size = result.face_size
@@ -271,6 +279,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
                "rigid": result.timings_s["rigid"] + result.timings_s["affine"],
                "nonrigid_coarse": result.timings_s["nonrigid_coarse"],
                "nonrigid_dense": result.timings_s["nonrigid_dense"], "metrics": metrics_seconds}
+    if first_pass is not None:
+        timings["first_pass"] = float(sum(first_pass.values()))
     timings["total"] = float(load_seconds) + time.perf_counter() - started
     report = {
         "format": REPORT_FORMAT,
@@ -288,6 +298,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "head_coverage": float(result.head_coverage),
             "head_choice": None if result.head_choice is None else dict(result.head_choice),
             "matched_openings": list(result.matched_openings),
+            "parts_left_out": None if skin is None else {"parts": skin.parts, "vertices": skin.vertices,
+                                                         "about": SKIN_ABOUT},
             "iterations": dict(result.iterations),
             "face_size": size,
             "fit_error": fit,
@@ -309,6 +321,45 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     }
     return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report,
                               target_errors=back, target_covered=back_covered)
+
+
+SKIN_ABOUT = ("separate parts that are not the face's skin (eyeballs, teeth, lashes, shells over the eyes: "
+              "faceapp.core.mapping.accessory_parts), left out of a second fit")
+
+
+@dataclass(frozen=True)
+class SkinSurface:
+    """A target's surface without its accessory parts (:func:`skin_surface`).
+
+    mesh     : the welded target with only the skin's polygons (all vertices kept)
+    parts    : how many parts were left out
+    vertices : how many vertices they have
+    """
+
+    mesh: object
+    parts: int
+    vertices: int
+
+
+def skin_surface(mesh, dense, template, face_size: float) -> SkinSurface | None:
+    """The target without the separate parts that are not its skin, when some lie where the
+    fitted template ``dense`` (n, 3) is (they can pull it: lashes and the shells over the eyes
+    drew the lids, measured on ICT's whole head with its 56 parts: correspondence p95 0.79 /
+    0.93 / 0.92% of face size, 0.56 / 0.70 / 0.77 fitted to the skin, as with the head alone);
+    None when there are none (a single-part scan, or parts far from the face)."""
+    from faceapp.core.mapping import accessory_parts
+
+    welded = mesh.welded()[0]
+    if welded.n_components == 1:
+        return None
+    left_out = accessory_parts(welded, dense, template.dense, face_size)
+    low, high = dense.min(axis=0) - 0.05 * face_size, dense.max(axis=0) + 0.05 * face_size
+    if not np.any(left_out & np.all((welded.vertices >= low) & (welded.vertices <= high), axis=1)):
+        return None
+    kept = np.add.reduceat((~left_out[welded.face_vertices]).astype(np.int64), welded.face_offsets[:-1]) \
+        == welded.face_sizes
+    skin = welded.with_faces(kept)
+    return SkinSurface(skin, int(len(np.unique(welded.components[left_out]))), int(left_out.sum()))
 
 
 def run_registration(target, landmarks, options=None, template=None, on_step=None, **kwargs) -> TargetRegistration:

@@ -82,6 +82,10 @@ def run(args) -> int:
           f"dense {t['nonrigid_dense']:.2f})")
     if reg.get("matched_openings"):
         print(f"openings matched onto the target's holes: {', '.join(reg['matched_openings'])}")
+    if reg.get("parts_left_out"):
+        left_out = reg["parts_left_out"]
+        print(f"fitted again to the skin alone: {left_out['parts']} separate parts (eyeballs, teeth, lashes...; "
+              f"{left_out['vertices']} vertices) left out, first fit {t['first_pass']:.2f} s")
     flagged = report["landmarks"]["flagged"]
     if report["landmarks"]["method"] != "file":
         counts = ", ".join(f"{n} {s}" for s, n in report["landmarks"].get("source_counts", {}).items())
