@@ -1,0 +1,136 @@
+"""Targets as real characters come: with separate parts, and with their vertices repeated along seams.
+
+    python benchmarks/parts.py [--identities H0,H3,H7] [--no-auto]
+
+Two tables, on held-out ICT identities (``benchmarks/ground_truth.py``), whose true positions
+are known:
+
+1. **Whole heads.** ICT's whole head has 56 parts: the skin, eyeballs, teeth, gums, tongue,
+   lashes and the shells over the eyes, as a game character's or a scanned-and-rigged head's
+   file has. Registration (``register_target``, default options) of the whole head and of
+   its face-and-neck part alone, with the true and with the proposed landmarks: correspondence
+   p95 (% of face size), the parts the fit left out, the time.
+2. **Texture seams.** The face-and-neck part with its vertices repeated along seams (12
+   islands, as a glTF exporter writes them), through registration and transfer with the true
+   landmarks: how far the two copies of a seam vertex move apart in the worst shape, and how far
+   each shape is from the one the unseamed part gets (% of face size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+import ground_truth  # noqa: E402
+from transfer_cases import with_seams  # noqa: E402
+
+
+def whole_head(identity) -> "Mesh":
+    """The identity's whole ICT head, every part (ICT's own topology)."""
+    from faceapp.core.mesh import Mesh
+
+    neutral, _ = ground_truth.ict_model()
+    return Mesh(identity.vertices, neutral.face_vertices, neutral.face_offsets)
+
+
+def islands(mesh, rows: int = 3, columns: int = 4) -> np.ndarray:
+    """(f,) int: a grid of seam islands over the face (by each polygon's first corner)."""
+    first = mesh.vertices[mesh.face_vertices[mesh.face_offsets[:-1]]]
+    x = np.digitize(first[:, 0], np.quantile(first[:, 0], np.linspace(0, 1, columns + 1)[1:-1]))
+    y = np.digitize(first[:, 1], np.quantile(first[:, 1], np.linspace(0, 1, rows + 1)[1:-1]))
+    return x * rows + y
+
+
+def correspondence_p95(registration, truth, size) -> float:
+    from faceapp.core import metrics
+
+    return 100 * float(np.percentile(metrics.correspondence_errors(registration.result.dense, truth), 95)) / size
+
+
+def whole_heads(names, template, auto: bool) -> None:
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.pipeline.propose import propose_landmarks
+    from faceapp.pipeline.register import run_registration
+
+    print(f"{'identity':9s} {'target':14s} {'parts':>5s} {'landmarks':9s} {'corr p95':>8s} {'left out':>14s} {'time s':>6s}")
+    for name in names:
+        identity = ground_truth.face(name)
+        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
+        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
+        size = float(np.linalg.norm(np.ptp(true, axis=0)))
+        for label, mesh in (("whole head", whole_head(identity)), ("face and neck", ground_truth._head_mesh(identity.vertices))):
+            sets = {"true": LandmarkSet(tuple(template.landmark_names), true)}
+            if auto:
+                sets["proposed"] = propose_landmarks(mesh, template=template).landmark_set()
+            for kind, landmarks in sets.items():
+                start = time.perf_counter()
+                registration = run_registration(mesh, landmarks, template=template)
+                seconds = time.perf_counter() - start
+                left_out = registration.report["registration"]["parts_left_out"]
+                text = "-" if left_out is None else f"{left_out['parts']} ({left_out['vertices']} v)"
+                print(f"{name:9s} {label:14s} {mesh.n_components:5d} {kind:9s} "
+                      f"{correspondence_p95(registration, truth, size):8.2f} {text:>14s} {seconds:6.2f}", flush=True)
+
+
+def seams(names, template) -> None:
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import transfer_to_target
+
+    print(f"\n{'identity':9s} {'vertices':>8s} {'repeated':>8s} {'parts':>5s} {'worst seam gap':>14s} "
+          f"{'vs unseamed':>11s} {'corr p95':>8s} {'unseamed':>8s}")
+    for name in names:
+        identity = ground_truth.face(name)
+        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
+        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
+        size = float(np.linalg.norm(np.ptp(true, axis=0)))
+        landmarks = LandmarkSet(tuple(template.landmark_names), true)
+        plain = ground_truth._head_mesh(identity.vertices)
+        seamed, original = with_seams(plain, islands(plain))
+        out = {}
+        for label, mesh in (("plain", plain), ("seamed", seamed)):
+            registration = run_registration(mesh, landmarks, template=template)
+            transfer = transfer_to_target(mesh, registration.result.dense, template,
+                                          face_size=registration.result.face_size, quality=False)
+            out[label] = (registration, transfer.target_deltas)
+        deltas = out["seamed"][1]
+        repeated = np.flatnonzero(np.bincount(original)[original] > 1)
+        order = repeated[np.argsort(original[repeated], kind="stable")]
+        starts = np.flatnonzero(np.diff(original[order], prepend=-1))
+        gap = max(float(np.ptp(deltas[:, order[a:b]], axis=1).max())
+                  for a, b in zip(starts, list(starts[1:]) + [len(order)]))
+        difference = float(np.abs(deltas - out["plain"][1][:, original]).max())
+        print(f"{name:9s} {seamed.n_vertices:8d} {seamed.n_vertices - plain.n_vertices:8d} {seamed.n_components:5d} "
+              f"{100 * gap / size:13.3f}% {100 * difference / size:10.3f}% "
+              f"{correspondence_p95(out['seamed'][0], truth, size):8.2f} "
+              f"{correspondence_p95(out['plain'][0], truth, size):8.2f}", flush=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--identities", default="H0,H3,H7", help="held-out identities (ground_truth.HELDOUT_FACES)")
+    parser.add_argument("--no-auto", action="store_true", help="skip the proposed landmarks")
+    args = parser.parse_args(argv)
+
+    from faceapp.io.template import load_template
+
+    template = load_template()
+    names = args.identities.split(",")
+    whole_heads(names, template, not args.no_auto)
+    seams(names, template)
+    print("\ncorr p95: correspondence error p95, % of face size; left out: separate parts the fit left out "
+          "(faceapp.core.mapping.accessory_parts) and their vertices; seam gap: the farthest two copies of a "
+          "seam vertex move apart in any shape; vs unseamed: largest difference of any shape from the unseamed "
+          "part's, vertex for vertex")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
