@@ -351,3 +351,24 @@ def test_cli_register_auto_reports_the_path_of_every_landmark(tmp_path, target_f
     assert report["timings_s"]["landmarks"] > 0
     assert (out / "conformed.ply").exists()
     assert len(built) == 1
+
+
+@pytest.mark.slow
+def test_a_head_with_eyes_teeth_and_lashes_is_proposed_on_its_skin(template):
+    """ICT's whole head (56 parts): the check fit is done again on the skin, and the landmarks
+    come out as good as on the head part alone (measured max 0.67% / 0.69% of face size,
+    medians 0.16 / 0.19%; 1.22% max when the check fit keeps the lashes and eye shells)."""
+    from faceapp.pipeline.propose import propose_landmarks
+    from transfer_cases import ict_head_part, ict_neutral_mesh
+
+    whole, head = ict_neutral_mesh(), ict_head_part()
+    true = whole.vertices[template.landmark_ict_vertices]
+    size = float(np.linalg.norm(np.ptp(true, axis=0)))
+    errors = {}
+    for label, mesh in (("whole", whole), ("head", head)):
+        proposal = propose_landmarks(mesh, template=template)
+        errors[label] = np.linalg.norm(proposal.positions - true, axis=1) / size
+        if label == "whole":
+            assert any("fitted again to the skin" in line for line in proposal.report)
+    assert errors["whole"].max() <= 1.3 * errors["head"].max()
+    assert np.median(errors["whole"]) <= 1.3 * np.median(errors["head"])

@@ -227,6 +227,7 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     """
     from faceapp.core.correspondence import SurfaceIndex
     from faceapp.core.landmark_fit import combine_landmarks, landmark_fit
+    from faceapp.pipeline.register import skin_surface
 
     start = time.perf_counter()
     if mesh.n_vertices < 3:
@@ -273,6 +274,13 @@ def propose_landmarks(mesh: Mesh, *, size: int = DEFAULT_SIZE, observer=None, su
     t0 = time.perf_counter()
     fit = landmark_fit(surface, template, detected, detected_confidence ** 2)
     log += (_fit_line(fit, time.perf_counter() - t0),)
+    skin = skin_surface(mesh, fit.vertices, template, fit.face_size, template.coarse)
+    if skin is not None:        # lashes, eyeballs, teeth: the landmarks are read off the skin
+        t0 = time.perf_counter()
+        surface = SurfaceIndex.from_mesh(skin.mesh)
+        fit = landmark_fit(surface, template, detected, detected_confidence ** 2)
+        log += (f"fitted again to the skin ({skin.parts} separate parts left out): "
+                + _fit_line(fit, time.perf_counter() - t0),)
     if fit.score > DOUBTFUL_SCORE:
         t0 = time.perf_counter()
         try:

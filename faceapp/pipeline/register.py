@@ -341,19 +341,21 @@ class SkinSurface:
     vertices: int
 
 
-def skin_surface(mesh, dense, template, face_size: float) -> SkinSurface | None:
+def skin_surface(mesh, fitted, template, face_size: float, level=None) -> SkinSurface | None:
     """The target without the separate parts that are not its skin, when some lie where the
-    fitted template ``dense`` (n, 3) is (they can pull it: lashes and the shells over the eyes
-    drew the lids, measured on ICT's whole head with its 56 parts: correspondence p95 0.79 /
-    0.93 / 0.92% of face size, 0.56 / 0.70 / 0.77 fitted to the skin, as with the head alone);
-    None when there are none (a single-part scan, or parts far from the face)."""
+    fitted template ``fitted`` (n, 3) of ``level`` (default the dense one) is: they can pull
+    it (lashes and the shells over the eyes drew the lids, measured on ICT's whole head with its
+    56 parts: correspondence p95 0.79 / 0.93 / 0.92% of face size, 0.56 / 0.70 / 0.77 fitted
+    to the skin, as with the head alone); None when there are none (a single-part scan, or
+    parts far from the face)."""
     from faceapp.core.mapping import accessory_parts
 
     welded = mesh.welded()[0]
     if welded.n_components == 1:
         return None
-    left_out = accessory_parts(welded, dense, template.dense, face_size)
-    low, high = dense.min(axis=0) - 0.05 * face_size, dense.max(axis=0) + 0.05 * face_size
+    fitted = np.asarray(fitted, dtype=np.float64)
+    left_out = accessory_parts(welded, fitted, template.dense if level is None else level, face_size)
+    low, high = fitted.min(axis=0) - 0.05 * face_size, fitted.max(axis=0) + 0.05 * face_size
     if not np.any(left_out & np.all((welded.vertices >= low) & (welded.vertices <= high), axis=1)):
         return None
     kept = np.add.reduceat((~left_out[welded.face_vertices]).astype(np.int64), welded.face_offsets[:-1]) \
