@@ -59,7 +59,8 @@ def whole_heads(names, template, auto: bool) -> None:
     from faceapp.pipeline.propose import propose_landmarks
     from faceapp.pipeline.register import run_registration
 
-    print(f"{'identity':9s} {'target':14s} {'parts':>5s} {'landmarks':9s} {'corr p95':>8s} {'left out':>14s} {'time s':>6s}")
+    print(f"{'identity':9s} {'target':14s} {'parts':>5s} {'landmarks':9s} {'lm median':>9s} {'corr p95':>8s} "
+          f"{'left out':>14s} {'time s':>6s}")
     for name in names:
         identity = ground_truth.face(name)
         truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
@@ -75,7 +76,8 @@ def whole_heads(names, template, auto: bool) -> None:
                 seconds = time.perf_counter() - start
                 left_out = registration.report["registration"]["parts_left_out"]
                 text = "-" if left_out is None else f"{left_out['parts']} ({left_out['vertices']} v)"
-                print(f"{name:9s} {label:14s} {mesh.n_components:5d} {kind:9s} "
+                median = 100 * float(np.median(np.linalg.norm(landmarks.positions - true, axis=1))) / size
+                print(f"{name:9s} {label:14s} {mesh.n_components:5d} {kind:9s} {median:9.2f} "
                       f"{correspondence_p95(registration, truth, size):8.2f} {text:>14s} {seconds:6.2f}", flush=True)
 
 
@@ -125,7 +127,8 @@ def main(argv=None) -> int:
     names = args.identities.split(",")
     whole_heads(names, template, not args.no_auto)
     seams(names, template)
-    print("\ncorr p95: correspondence error p95, % of face size; left out: separate parts the fit left out "
+    print("\nlm median: the landmarks' median distance to the true ones (0 for the true ones); "
+          "corr p95: correspondence error p95, % of face size; left out: separate parts the fit left out "
           "(faceapp.core.mapping.accessory_parts) and their vertices; seam gap: the farthest two copies of a "
           "seam vertex move apart in any shape; vs unseamed: largest difference of any shape from the unseamed "
           "part's, vertex for vertex")
