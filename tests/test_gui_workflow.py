@@ -801,3 +801,41 @@ def test_bad_project_files_show_the_reason_and_the_window_stays(qtbot, tmp_path,
             assert win.isVisible() and win.target.path.name.startswith("suzanne")
     finally:
         close_window(win)
+
+
+def test_a_head_with_eyes_and_teeth_is_fitted_again_to_its_skin(qtbot, tmp_path, ict_dir):
+    """ICT's whole head (eyeballs, teeth, lashes, eye shells): after the first fit the window
+    says it fits again to the skin alone, the bar never goes back, and the result says which
+    parts were left out."""
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.io.landmarks import write_landmarks
+    from faceapp.io.meshes import load_mesh
+    from faceapp.io.template import load_template
+
+    template = load_template()
+    target = ict_dir / "FaceXModel" / "generic_neutral_mesh.obj"
+    landmarks = tmp_path / "head.landmarks.json"
+    vertices = load_mesh(target).mesh.vertices
+    write_landmarks(landmarks, LandmarkSet(tuple(template.landmark_names), vertices[template.landmark_ict_vertices]))
+    win = MainWindow(recovery_dir=tmp_path / "recovery")
+    win.show()
+    QTest.qWaitForWindowExposed(win)
+    try:
+        assert win.open_file(target) and win.load_landmarks(landmarks)
+        win.select_step("fit")
+        panel = win.fit_panel
+        seen = []
+        timer = QTimer()
+        timer.setInterval(20)
+        timer.timeout.connect(lambda: seen.append((panel.progress.value(), panel.iteration_label.text())))
+        timer.start()
+        assert panel.run()
+        wait_until(lambda: not panel.running, timeout=300)
+        timer.stop()
+        values = [value for value, _ in seen]
+        assert all(b >= a for a, b in zip(values, values[1:])), "the progress went back"
+        assert any(label.startswith("fit 2 of 2 (the skin alone") for _, label in seen)
+        left_out = win.project.results.report["registration"]["parts_left_out"]
+        assert left_out["parts"] >= 40 and panel.progress.value() == 100
+    finally:
+        close_window(win)

@@ -277,13 +277,14 @@ def test_a_head_with_eyes_teeth_and_lashes_is_fitted_to_its_skin(template):
     landmarks = LandmarkSet(tuple(template.landmark_names), whole.vertices[template.landmark_ict_vertices])
     size = float(np.linalg.norm(np.ptp(landmarks.positions, axis=0)))
     truth = np.asarray(template.dense.neutral)
-    fits = {}
+    fits, marked = {}, {"whole": set(), "head": set()}
     for label, mesh in (("whole", whole), ("head", head)):
-        registration = run_registration(mesh, landmarks, template=template)
+        registration = run_registration(mesh, landmarks, template=template, on_step=lambda s: marked[label].add(s.fit))
         errors = metrics.correspondence_errors(registration.result.dense, truth) / size
         fits[label] = (float(np.percentile(errors, 95)), registration.report)
     left_out = fits["whole"][1]["registration"]["parts_left_out"]
     assert left_out["parts"] >= 40 and left_out["vertices"] >= 12000     # the eyeballs alone have 3140
     assert fits["head"][1]["registration"]["parts_left_out"] is None         # one part: one fit
     assert fits["whole"][1]["timings_s"]["first_pass"] > 0
+    assert marked == {"whole": {None, (1, 2, "skin")}, "head": {None}}     # observers see the second fit as such
     assert fits["whole"][0] <= 1.1 * fits["head"][0] + 1e-4 and fits["whole"][0] < 0.003

@@ -50,6 +50,7 @@ from faceapp.core.geometry import VertexNormals, triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
 from faceapp.core.sparse_factor import DiagonalShift, RefactorableFactor
+from faceapp.core.steps import restepped
 from faceapp.core.types import BoolArray, FloatArray, IntArray, as_finite_points
 
 COARSE_EXTENTS = ("head", "face")
@@ -1065,20 +1066,10 @@ def _carry(matrix, rest: FloatArray, fitted: FloatArray, fitted_rest: FloatArray
     return rest + matrix @ (fitted - fitted_rest)
 
 
-def _restepped(steps, change):
-    """Re-yield a fit's steps as ``change(step)``; returns the fit's result."""
-    while True:
-        try:
-            step = next(steps)
-        except StopIteration as done:
-            return done.value
-        yield change(step)
-
-
 def _carried(steps, matrix, rest, fitted_rest, level_name: str):
     """Re-yield a level fit's steps with its vertices carried to another level (:func:`_carry`),
     so that observers see the face template while the head is fitted; returns the fit's result."""
-    return _restepped(steps, lambda step: replace(step, vertices=_carry(matrix, rest, step.vertices, fitted_rest),
+    return restepped(steps, lambda step: replace(step, vertices=_carry(matrix, rest, step.vertices, fitted_rest),
                                                   level=level_name))
 
 
@@ -1276,7 +1267,7 @@ def _closer_of_head_and_face(index, target_landmarks, template, options, landmar
                ("face", replace(options, coarse_extent="face", head_unsure=None)))
     for number, (extent, forced) in enumerate(extents):
         steps = register_iter(index, target_landmarks, template, forced, landmark_weights=landmark_weights)
-        result = yield from _restepped(steps, lambda step: replace(step, fit=(number, len(extents), extent)))
+        result = yield from restepped(steps, lambda step: replace(step, fit=(number, len(extents), extent)))
         errors, covered = template_to_target_errors(result.dense, index)
         fits[extent] = (float(errors[covered].mean() if covered.any() else errors.mean()) / face_size, result)
     kept = min(fits, key=lambda extent: fits[extent][0])

@@ -21,3 +21,13 @@ def drain(generator: Generator[Any, None, Any], on_step: Callable[[Any], None] |
             except BaseException:
                 generator.close()
                 raise
+
+
+def restepped(steps: Generator[Any, None, Any], change: Callable[[Any], Any]):
+    """Re-yield a step generator's steps as ``change(step)``; returns its return value."""
+    while True:
+        try:
+            step = next(steps)
+        except StopIteration as done:
+            return done.value
+        yield change(step)

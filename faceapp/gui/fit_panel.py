@@ -33,7 +33,7 @@ STEP_DRAW_INTERVAL = 0.2
 #: not drawn, 2.7 s
 STEP_DRAW_SHARE = 0.25
 #: what each of two fits of an unsure head coverage fits, as the iteration label says it
-FIT_EXTENT_NAMES = {"head": "whole head", "face": "face mask"}
+FIT_EXTENT_NAMES = {"head": "whole head", "face": "face mask", "skin": "the skin alone, lashes, eyes and teeth left out"}
 
 #: (option, label, minimum, maximum, step, decimals, tooltip) of the numeric option fields
 NUMBER_FIELDS = (

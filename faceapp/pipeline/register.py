@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -201,6 +201,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     from faceapp.core.correspondence import SurfaceIndex
     from faceapp.core.landmarks import SOURCE_USER
     from faceapp.core.nonrigid import RegistrationOptions, landmark_confidence_weights, register_iter
+    from faceapp.core.steps import restepped
 
     started = time.perf_counter()
     if template is None:
@@ -236,7 +237,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
         first_pass = dict(result.timings_s)
         index = SurfaceIndex.from_mesh(skin.mesh)
         index_seconds += time.perf_counter() - t0
-        result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
+        steps = register_iter(index, positions, template, options, landmark_weights=weights)
+        result = yield from restepped(steps, lambda step: step if step.fit else replace(step, fit=SKIN_FIT))
 
     t0 = time.perf_counter()
     size = result.face_size
@@ -323,6 +325,8 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
                               target_errors=back, target_covered=back_covered)
 
 
+#: RegistrationStep.fit of the second fit's steps: (number, count, what it fits)
+SKIN_FIT = (1, 2, "skin")
 SKIN_ABOUT = ("separate parts that are not the face's skin (eyeballs, teeth, lashes, shells over the eyes: "
               "faceapp.core.mapping.accessory_parts), left out of a second fit")
 
