@@ -98,6 +98,7 @@ def test_faceapp_run_on_a_glb_with_seams(tmp_path, template):
     from faceapp.core.landmarks import LandmarkSet
     from faceapp.io.landmarks import write_landmarks
     from faceapp.io.meshes import load_mesh
+    from tools.gltf_validator import assert_valid_gltf
 
     face = ict_head_part()
     mouth = face.vertices[template.landmark_ict_vertices[list(template.landmark_names).index("lip_upper_mid")]]
@@ -109,13 +110,18 @@ def test_faceapp_run_on_a_glb_with_seams(tmp_path, template):
                                            face.vertices[template.landmark_ict_vertices]))
     assert main(["info", str(target), "--json"]) == 0
     out = tmp_path / "run"
-    assert main(["run", str(target), "--landmarks", str(landmarks), "--out", str(out), "--export", "shapes"]) == 0
+    assert main(["run", str(target), "--landmarks", str(landmarks), "--out", str(out), "--export", "shapes,glb",
+                 "--emotions", "happiness"]) == 0
     plain_target = tmp_path / "plain.glb"
     trimesh.Trimesh(face.vertices, face.triangles, process=False).export(plain_target)
     plain_out = tmp_path / "plain"
     assert main(["run", str(plain_target), "--landmarks", str(landmarks), "--out", str(plain_out),
                  "--export", "shapes"]) == 0
     report = json.loads((out / "report.json").read_text())
+    glb = out / report["outputs"]["glb"][0]
+    validation = assert_valid_gltf(glb)                     # the real validator
+    assert validation["info"]["hasMorphTargets"] and validation["info"]["animationCount"] >= 1
+    assert validation["info"]["totalVertexCount"] == seamed.n_vertices      # the file's own split vertices
     assert report["target"]["parts"] == 1 and report["target"]["repeated_vertices"] == seamed.n_vertices - face.n_vertices
     neutral = load_mesh(target).mesh.vertices
     assert len(neutral) == seamed.n_vertices
