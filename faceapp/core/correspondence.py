@@ -289,10 +289,11 @@ class SurfaceIndex:
     def from_mesh(cls, mesh, **options) -> "SurfaceIndex":
         """The index of a :class:`faceapp.core.mesh.Mesh` (its triangulation, or its points);
         a mesh's texture seams are joined first (:meth:`~faceapp.core.mesh.Mesh.welded`), so they
-        are neither boundaries that drop matches nor creases of the normals."""
+        are neither boundaries that drop matches nor creases of the normals, and its triangles
+        wound consistently (:attr:`~faceapp.core.mesh.Mesh.oriented_triangles`)."""
         mesh = mesh.welded()[0]
         normals = mesh.vertex_normals if mesh.is_points else None
-        triangles = None if mesh.is_points else mesh.triangles
+        triangles = None if mesh.is_points else mesh.oriented_triangles
         return cls(mesh.vertices, triangles, normals, **options)
 
     @property

@@ -273,6 +273,71 @@ def unique_pairs(pairs) -> tuple[IntArray, IntArray, IntArray]:
     return np.stack([keys // span, keys % span], axis=1), counts, inverse.ravel()
 
 
+def consistently_oriented(vertices, triangles) -> IntArray:
+    """(t, 3) int: the triangles with their winding made consistent across every shared edge.
+
+    Each connected patch (triangles joined by edges that exactly two of them use) is walked
+    breadth-first, and a triangle that runs over a shared edge in its neighbour's direction is
+    turned. Of the two windings of a patch, the one covering more of its area as given is kept:
+    a consistent mesh comes back unchanged, and one wound inward all over stays inward. A mesh
+    that cannot be oriented (a Moebius strip) keeps one break.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    f = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    t = len(f)
+    if t < 2:
+        return f.copy()
+    start, end = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)          # edge k of triangle i at 3i + k
+    span = np.int64(f.max() + 1)
+    keys = np.minimum(start, end) * span + np.maximum(start, end)
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    pair = np.flatnonzero(ordered[1:] == ordered[:-1])
+    # edges used by exactly two triangles: not three or more
+    manifold = np.ones(len(pair), bool)
+    manifold &= (pair + 2 >= len(ordered)) | (ordered[np.minimum(pair + 2, len(ordered) - 1)] != ordered[pair])
+    manifold &= (pair == 0) | (ordered[np.maximum(pair - 1, 0)] != ordered[pair])
+    a, b = order[pair[manifold]], order[pair[manifold] + 1]
+    same = start[a] == start[b]                                       # same direction: they disagree
+    if not same.any():
+        return f.copy()
+    low, high = np.minimum(a // 3, b // 3), np.maximum(a // 3, b // 3)
+    _, first = np.unique(low * np.int64(t) + high, return_index=True)
+    a, b, same = a[first], b[first], same[first]                      # one shared edge per neighbour pair
+    n_nodes = t + 1                                                   # node t: one root per patch
+    patches, patch = connected_components(coo_matrix((np.ones(len(a)), (a // 3, b // 3)), shape=(t, t)),
+                                          directed=False)
+    roots = np.unique(patch, return_index=True)[1]
+    rows = np.concatenate([a // 3, np.full(len(roots), t)])
+    cols = np.concatenate([b // 3, roots])
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes)).tocsr()
+    _, predecessor = breadth_first_order(graph, t, directed=False, return_predecessors=True)
+    parent = predecessor[:t]
+    # 1 + (1 when the two triangles of a shared edge disagree), looked up along the tree's edges
+    lookup = coo_matrix((same.astype(np.int8) + 1, (a // 3, b // 3)), shape=(t, t)).tocsr()
+    lookup = lookup + lookup.T
+    flip = np.zeros(t, np.int8)
+    has_parent = parent < t
+    flip[has_parent] = np.asarray(lookup[np.flatnonzero(has_parent), parent[has_parent]]).ravel() - 1
+    # parity to the patch root by pointer jumping
+    up = np.where(has_parent, parent, np.arange(t))
+    while True:
+        nxt = up[up]
+        flip = flip ^ np.where(up != np.arange(t), flip[up], 0).astype(np.int8)
+        if np.array_equal(nxt, up):
+            break
+        up = nxt
+    areas = triangle_areas(vertices, f)
+    turned = np.bincount(patch, weights=areas * flip, minlength=patches)
+    total = np.bincount(patch, weights=areas, minlength=patches)
+    flip = flip.astype(bool) ^ (turned > 0.5 * total)[patch]
+    out = f.copy()
+    out[flip] = out[flip][:, ::-1]
+    return out
+
+
 def triangle_edge_pairs(triangles) -> IntArray:
     """(3t, 2) int: every triangle's three edges as (low, high) vertex pairs, edge k of all the
     triangles (corners k, k + 1) one block after the other."""

@@ -250,6 +250,15 @@ class Mesh:
         """(t, 3) int: fan triangulation of every polygon (empty for point clouds)."""
         return self._fan[0]
 
+    @cached_property
+    def oriented_triangles(self) -> IntArray:
+        """(t, 3) int: :attr:`triangles` with their winding made consistent over the surface
+        (:func:`faceapp.core.geometry.consistently_oriented`): normals, matching and drawing use
+        these, so a file whose polygons are wound every which way still has one front side."""
+        from faceapp.core.geometry import consistently_oriented
+
+        return consistently_oriented(self.vertices, self.triangles) if len(self.triangles) else self.triangles
+
     @property
     def triangle_face(self) -> IntArray:
         """(t,) int: the polygon each triangle of :attr:`triangles` comes from."""
@@ -355,7 +364,7 @@ class Mesh:
         else:
             from faceapp.core.geometry import vertex_normals
 
-            return vertex_normals(self.vertices, self.triangles)
+            return vertex_normals(self.vertices, self.oriented_triangles)
         length = np.linalg.norm(normals, axis=1, keepdims=True)
         return normals / np.where(length > 0, length, 1.0)
 

@@ -130,7 +130,7 @@ class ViewRenderer:
             centres = self._vertices
             self._spacing = point_spacing(self._vertices)
         else:
-            self._elements = mesh.triangles
+            self._elements = mesh.oriented_triangles
             centres = mesh.vertices[self._elements].mean(axis=1) if len(self._elements) else np.zeros((0, 3))
             self._spacing = 0.0
         self._centres = cKDTree(centres) if len(self._elements) > self.LOCAL_ABOVE else None
