@@ -1,8 +1,8 @@
-"""Targets as real characters come: with separate parts, and with their vertices repeated along seams.
+"""Targets as real files come: with separate parts, vertices repeated along seams, mixed windings.
 
     python benchmarks/parts.py [--identities H0,H3,H7] [--no-auto]
 
-Two tables, on held-out ICT identities (``benchmarks/ground_truth.py``), whose true positions
+Three tables, on held-out ICT identities (``benchmarks/ground_truth.py``), whose true positions
 are known:
 
 1. **Whole heads.** ICT's whole head has 56 parts: the skin, eyeballs, teeth, gums, tongue,
@@ -14,6 +14,11 @@ are known:
    islands, as a glTF exporter writes them), through registration and transfer with the true
    landmarks: how far the two copies of a seam vertex move apart in the worst shape, and how far
    each shape is from the one the unseamed part gets (% of face size).
+3. **Windings.** The face-and-neck part with 30% of its triangles, its left half, or all of
+   them wound the other way: correspondence p95 and how far each shape is from the one the
+   consistently wound part gets. A vertex exactly where the lips touch takes one lip or the
+   other on differences of 1e-13 in the fit: a wound-inward copy can differ there (3-9 vertices
+   here, the same as a consistent copy fitted with a 1e-13 difference).
 """
 
 from __future__ import annotations
@@ -115,6 +120,39 @@ def seams(names, template) -> None:
               f"{correspondence_p95(out['plain'][0], truth, size):8.2f}", flush=True)
 
 
+def windings(names, template) -> None:
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.core.mesh import Mesh
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import transfer_to_target
+
+    print(f"\n{'identity':9s} {'winding':18s} {'corr p95':>8s} {'vs consistent':>13s} {'vertices off':>12s}")
+    for name in names:
+        identity = ground_truth.face(name)
+        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
+        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
+        size = float(np.linalg.norm(np.ptp(true, axis=0)))
+        landmarks = LandmarkSet(tuple(template.landmark_names), true)
+        head = ground_truth._head_mesh(identity.vertices)
+        triangles = head.triangles
+        centres = head.vertices[triangles].mean(axis=1)
+        turned = {"consistent": np.zeros(len(triangles), bool),
+                  "30% turned": np.random.default_rng(0).random(len(triangles)) < 0.3,
+                  "left half turned": centres[:, 0] > 0, "all turned": np.ones(len(triangles), bool)}
+        reference = None
+        for label, which in turned.items():
+            wound = triangles.copy()
+            wound[which] = wound[which][:, ::-1]
+            mesh = Mesh.from_triangles(head.vertices, wound)
+            registration = run_registration(mesh, landmarks, template=template)
+            deltas = transfer_to_target(mesh, registration.result.dense, template,
+                                        face_size=registration.result.face_size, quality=False).target_deltas
+            reference = deltas if reference is None else reference
+            off = np.abs(deltas - reference).max(axis=(0, 2)) / size
+            print(f"{name:9s} {label:18s} {correspondence_p95(registration, truth, size):8.2f} "
+                  f"{100 * float(off.max()):12.3f}% {int(np.count_nonzero(off > 1e-3)):12d}", flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--identities", default="H0,H3,H7", help="held-out identities (ground_truth.HELDOUT_FACES)")
@@ -127,11 +165,13 @@ def main(argv=None) -> int:
     names = args.identities.split(",")
     whole_heads(names, template, not args.no_auto)
     seams(names, template)
+    windings(names, template)
     print("\nlm median: the landmarks' median distance to the true ones (0 for the true ones); "
           "corr p95: correspondence error p95, % of face size; left out: separate parts the fit left out "
           "(faceapp.core.mapping.accessory_parts) and their vertices; seam gap: the farthest two copies of a "
           "seam vertex move apart in any shape; vs unseamed: largest difference of any shape from the unseamed "
-          "part's, vertex for vertex")
+          "part's, vertex for vertex; vs consistent: the same for the consistently wound part's shapes, and how many vertices are over 0.1% off "
+          "(a few vertices where the lips touch take one lip or the other on differences of 1e-13 in the fit)")
     return 0
 
 
