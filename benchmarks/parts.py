@@ -53,6 +53,17 @@ def islands(mesh, rows: int = 3, columns: int = 4) -> np.ndarray:
     return x * rows + y
 
 
+def identity_case(name: str, template):
+    """(identity, true dense template positions (n, 3), true landmarks LandmarkSet, face size)."""
+    from faceapp.core.landmarks import LandmarkSet
+
+    identity = ground_truth.face(name)
+    truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
+    true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
+    size = float(np.linalg.norm(np.ptp(true, axis=0)))
+    return identity, truth, LandmarkSet(tuple(template.landmark_names), true), size
+
+
 def correspondence_p95(registration, truth, size) -> float:
     from faceapp.core import metrics
 
@@ -60,19 +71,16 @@ def correspondence_p95(registration, truth, size) -> float:
 
 
 def whole_heads(names, template, auto: bool) -> None:
-    from faceapp.core.landmarks import LandmarkSet
     from faceapp.pipeline.propose import propose_landmarks
     from faceapp.pipeline.register import run_registration
 
     print(f"{'identity':9s} {'target':14s} {'parts':>5s} {'landmarks':9s} {'lm median':>9s} {'corr p95':>8s} "
           f"{'left out':>14s} {'time s':>6s}")
     for name in names:
-        identity = ground_truth.face(name)
-        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
-        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
-        size = float(np.linalg.norm(np.ptp(true, axis=0)))
+        identity, truth, true_landmarks, size = identity_case(name, template)
+        true = true_landmarks.positions
         for label, mesh in (("whole head", whole_head(identity)), ("face and neck", ground_truth._head_mesh(identity.vertices))):
-            sets = {"true": LandmarkSet(tuple(template.landmark_names), true)}
+            sets = {"true": true_landmarks}
             if auto:
                 sets["proposed"] = propose_landmarks(mesh, template=template).landmark_set()
             for kind, landmarks in sets.items():
@@ -87,18 +95,13 @@ def whole_heads(names, template, auto: bool) -> None:
 
 
 def seams(names, template) -> None:
-    from faceapp.core.landmarks import LandmarkSet
     from faceapp.pipeline.register import run_registration
     from faceapp.pipeline.transfer import transfer_to_target
 
     print(f"\n{'identity':9s} {'vertices':>8s} {'repeated':>8s} {'parts':>5s} {'worst seam gap':>14s} "
           f"{'vs unseamed':>11s} {'corr p95':>8s} {'unseamed':>8s}")
     for name in names:
-        identity = ground_truth.face(name)
-        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
-        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
-        size = float(np.linalg.norm(np.ptp(true, axis=0)))
-        landmarks = LandmarkSet(tuple(template.landmark_names), true)
+        identity, truth, landmarks, size = identity_case(name, template)
         plain = ground_truth._head_mesh(identity.vertices)
         seamed, original = with_seams(plain, islands(plain))
         out = {}
@@ -121,18 +124,13 @@ def seams(names, template) -> None:
 
 
 def windings(names, template) -> None:
-    from faceapp.core.landmarks import LandmarkSet
     from faceapp.core.mesh import Mesh
     from faceapp.pipeline.register import run_registration
     from faceapp.pipeline.transfer import transfer_to_target
 
     print(f"\n{'identity':9s} {'winding':18s} {'corr p95':>8s} {'vs consistent':>13s} {'vertices off':>12s}")
     for name in names:
-        identity = ground_truth.face(name)
-        truth = ground_truth.true_template_positions(template, identity.vertices)["dense"]
-        true = identity.vertices[np.asarray(template.landmark_ict_vertices)]
-        size = float(np.linalg.norm(np.ptp(true, axis=0)))
-        landmarks = LandmarkSet(tuple(template.landmark_names), true)
+        identity, truth, landmarks, size = identity_case(name, template)
         head = ground_truth._head_mesh(identity.vertices)
         triangles = head.triangles
         centres = head.vertices[triangles].mean(axis=1)

@@ -284,18 +284,9 @@ def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_d
     try:
         assert win.open_file(next((shared_data / "targets" / "brucewick").glob("*.obj")))
         assert win.load_landmarks(LANDMARKS / "brucewick.json")
-        win.select_step("fit")
         panel = win.fit_panel
-        seen = []
-        timer = QTimer()
-        timer.setInterval(20)
-        timer.timeout.connect(lambda: seen.append((panel.progress.value(), panel.iteration_label.text())))
-        timer.start()
-        assert panel.run()
-        wait_until(lambda: not panel.running, timeout=300)
-        timer.stop()
+        seen = fit_watching_progress(win)
         values = [value for value, _ in seen]
-        assert all(b >= a for a, b in zip(values, values[1:])), "the progress went back"
         labels = [label for _, label in seen]
         first = [i for i, label in enumerate(labels) if label.startswith("fit 1 of 2 (whole head)")]
         second = [i for i, label in enumerate(labels) if label.startswith("fit 2 of 2 (face mask)")]
@@ -305,6 +296,24 @@ def test_two_fits_of_a_stylised_head_show_one_progress(qtbot, tmp_path, shared_d
         assert set(win.project.results.report["registration"]["head_choice"]) == {"head", "face"}
     finally:
         close_window(win)
+
+
+def fit_watching_progress(win) -> list[tuple[int, str]]:
+    """Run the fit from the Fit step, sampling (progress bar value, iteration label) every 20 ms
+    until it ends; the bar must never go back."""
+    win.select_step("fit")
+    panel = win.fit_panel
+    seen = []
+    timer = QTimer()
+    timer.setInterval(20)
+    timer.timeout.connect(lambda: seen.append((panel.progress.value(), panel.iteration_label.text())))
+    timer.start()
+    assert panel.run()
+    wait_until(lambda: not panel.running, timeout=300)
+    timer.stop()
+    values = [value for value, _ in seen]
+    assert all(b >= a for a, b in zip(values, values[1:])), "the progress went back"
+    return seen
 
 
 def export_through_dialog(win, formats, folder, timeout: float = 300):
@@ -822,18 +831,8 @@ def test_a_head_with_eyes_and_teeth_is_fitted_again_to_its_skin(qtbot, tmp_path,
     QTest.qWaitForWindowExposed(win)
     try:
         assert win.open_file(target) and win.load_landmarks(landmarks)
-        win.select_step("fit")
         panel = win.fit_panel
-        seen = []
-        timer = QTimer()
-        timer.setInterval(20)
-        timer.timeout.connect(lambda: seen.append((panel.progress.value(), panel.iteration_label.text())))
-        timer.start()
-        assert panel.run()
-        wait_until(lambda: not panel.running, timeout=300)
-        timer.stop()
-        values = [value for value, _ in seen]
-        assert all(b >= a for a, b in zip(values, values[1:])), "the progress went back"
+        seen = fit_watching_progress(win)
         assert any(label.startswith("fit 2 of 2 (the skin alone") for _, label in seen)
         left_out = win.project.results.report["registration"]["parts_left_out"]
         assert left_out["parts"] >= 40 and panel.progress.value() == 100
