@@ -67,3 +67,21 @@ def test_a_face_wound_every_which_way_is_fitted_and_animated_as_a_consistent_one
         results[label] = (registration.result.dense, transfer.target_deltas)
     assert np.abs(results["mixed"][0] - results["consistent"][0]).max() <= 1e-6 * size
     assert np.abs(results["mixed"][1] - results["consistent"][1]).max() <= 1e-5 * size
+
+
+def test_faceapp_info_counts_the_triangles_wound_the_other_way(tmp_path, capsys):
+    import json
+
+    import trimesh
+
+    from faceapp.cli.main import main
+    from faceapp.io.meshes import save_mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    turned = np.random.default_rng(3).random(len(sphere.faces)) < 0.2
+    path = tmp_path / "mixed.ply"
+    save_mesh(Mesh.from_triangles(sphere.vertices, _flipped(sphere.faces, turned)), path)
+    assert main(["info", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["turned_triangles"] == int(turned.sum())
+    assert main(["info", str(path)]) == 0
+    assert f"{int(turned.sum())} triangles wound against the rest of their surface" in capsys.readouterr().out

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from faceapp.core.mesh import Mesh
 
 
@@ -35,7 +37,9 @@ def target_summary(target: Target) -> dict:
     """A JSON-ready description of the target: file, kind, counts, parts, holes, bounding box.
 
     Parts and holes are those of the surface: vertices the file repeats at one position (a glTF's
-    texture seams) are joined first and counted as ``repeated_vertices``."""
+    texture seams) are joined first and counted as ``repeated_vertices``; ``turned_triangles``
+    counts the triangles wound against the rest of their surface (faceapp turns them for its
+    own use, :attr:`Mesh.oriented_triangles`)."""
     mesh = target.mesh
     bounds = mesh.bounds
     surface = mesh.welded()[0]
@@ -49,6 +53,8 @@ def target_summary(target: Target) -> dict:
         "parts": surface.n_components,
         "holes": surface.n_holes,
         "repeated_vertices": mesh.n_vertices - surface.n_vertices,
+        "turned_triangles": 0 if mesh.is_points else int(np.count_nonzero(
+            np.any(surface.oriented_triangles != surface.triangles, axis=1))),
         "bounds": {"min": [float(v) for v in bounds[0]], "max": [float(v) for v in bounds[1]]},
         "diagonal": mesh.diagonal,
         "warnings": list(target.warnings),

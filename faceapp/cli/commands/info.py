@@ -102,6 +102,9 @@ def _print_target(summary: dict) -> None:
               f"{summary['parts']} part(s), {summary['holes']} hole(s)"
               + (f" (joined at {summary['repeated_vertices']} repeated vertices: texture seams)"
                  if summary.get("repeated_vertices") else ""))
+    if summary.get("turned_triangles"):
+        print(f"  {summary['turned_triangles']} triangles wound against the rest of their surface "
+              "(faceapp turns them for its own use; the exports keep them as they are)")
     bounds = summary["bounds"]
     size = " x ".join(f"{v:.4g}" for v in summary["size"])
     print(f"  bounding box {_vector(bounds['min'])} .. {_vector(bounds['max'])}, size {size} "
