@@ -64,16 +64,19 @@ def test_welding_joins_seams_but_not_parts_touching_at_a_point():
 
 
 @pytest.mark.slow
-def test_expressions_move_both_sides_of_a_seam_alike(template):
-    """ICT's head with seams down its midline and across the mouth: every shape and AU is the
-    same as on the head without seams, vertex for vertex. Without the weld they differ by 0.2%
-    of the largest motion here; on a registered head cut into twelve islands, an island mostly
-    off the face was held still as a separate part and jawOpen opened its seam by 5% of the
-    head's size."""
+@pytest.mark.parametrize("cut", ["quadrants", "triangle soup"])
+def test_expressions_move_both_sides_of_a_seam_alike(template, cut):
+    """ICT's head with seams down its midline and across the mouth, or as a triangle soup (every
+    triangle with its own three vertices, as some exporters write them): every shape and AU is
+    the same as on the head without seams, vertex for vertex. Without the weld they differ by
+    0.2% of the largest motion with the quadrants; a registered held-out head as a soup was 12.5%
+    of the face size off, and one cut into twelve islands opened its seams by 5% under jawOpen."""
     face = ict_head_part()
     mouth = face.vertices[template.landmark_ict_vertices[list(template.landmark_names).index("lip_upper_mid")]]
-    seamed, original = with_seams(face, quadrant_islands(face, mouth))
-    assert seamed.n_components == 4 and seamed.n_vertices > face.n_vertices + 100
+    islands = quadrant_islands(face, mouth) if cut == "quadrants" else np.arange(face.n_faces)
+    seamed, original = with_seams(face, islands)
+    assert seamed.n_components == (4 if cut == "quadrants" else face.n_faces)
+    assert seamed.n_vertices > face.n_vertices + 100
     size = float(np.linalg.norm(np.ptp(face.vertices[template.landmark_ict_vertices], axis=0)))
     plain = transfer_to_target(face, template.dense.neutral, template, face_size=size, quality=False)
     split = transfer_to_target(seamed, template.dense.neutral, template, face_size=size, quality=False)
