@@ -11,8 +11,8 @@ are known:
    its face-and-neck part alone, with the true and with the proposed landmarks: correspondence
    p95 (% of face size), the parts the fit left out, the time.
 2. **Texture seams.** The face-and-neck part with its vertices repeated along seams (12
-   islands, as a glTF exporter writes them), through registration and transfer with the true
-   landmarks: how far the two copies of a seam vertex move apart in the worst shape, and how far
+   islands, as a glTF exporter writes them; and as a triangle soup, every triangle with its own
+   vertices), through registration and transfer with the true landmarks: how far the two copies of a seam vertex move apart in the worst shape, and how far
    each shape is from the one the unseamed part gets (% of face size).
 3. **Windings.** The face-and-neck part with 30% of its triangles, its left half, or all of
    them wound the other way: correspondence p95 and how far each shape is from the one the
@@ -94,39 +94,40 @@ def whole_heads(names, template, auto: bool) -> None:
                       f"{correspondence_p95(registration, truth, size):8.2f} {text:>14s} {seconds:6.2f}", flush=True)
 
 
-def seams(names, template) -> None:
+def _fit_and_transfer(mesh, landmarks, template):
+    """(registration, (k, N, 3) target deltas) of one target with the default options."""
     from faceapp.pipeline.register import run_registration
     from faceapp.pipeline.transfer import transfer_to_target
 
-    print(f"\n{'identity':9s} {'vertices':>8s} {'repeated':>8s} {'parts':>5s} {'worst seam gap':>14s} "
+    registration = run_registration(mesh, landmarks, template=template)
+    return registration, transfer_to_target(mesh, registration.result.dense, template,
+                                            face_size=registration.result.face_size, quality=False).target_deltas
+
+
+def seams(names, template) -> None:
+    print(f"\n{'identity':9s} {'cut':13s} {'vertices':>8s} {'repeated':>8s} {'parts':>5s} {'worst seam gap':>14s} "
           f"{'vs unseamed':>11s} {'corr p95':>8s} {'unseamed':>8s}")
     for name in names:
         identity, truth, landmarks, size = identity_case(name, template)
         plain = ground_truth._head_mesh(identity.vertices)
-        seamed, original = with_seams(plain, islands(plain))
-        out = {}
-        for label, mesh in (("plain", plain), ("seamed", seamed)):
-            registration = run_registration(mesh, landmarks, template=template)
-            transfer = transfer_to_target(mesh, registration.result.dense, template,
-                                          face_size=registration.result.face_size, quality=False)
-            out[label] = (registration, transfer.target_deltas)
-        deltas = out["seamed"][1]
-        repeated = np.flatnonzero(np.bincount(original)[original] > 1)
-        order = repeated[np.argsort(original[repeated], kind="stable")]
-        starts = np.flatnonzero(np.diff(original[order], prepend=-1))
-        gap = max(float(np.ptp(deltas[:, order[a:b]], axis=1).max())
-                  for a, b in zip(starts, list(starts[1:]) + [len(order)]))
-        difference = float(np.abs(deltas - out["plain"][1][:, original]).max())
-        print(f"{name:9s} {seamed.n_vertices:8d} {seamed.n_vertices - plain.n_vertices:8d} {seamed.n_components:5d} "
-              f"{100 * gap / size:13.3f}% {100 * difference / size:10.3f}% "
-              f"{correspondence_p95(out['seamed'][0], truth, size):8.2f} "
-              f"{correspondence_p95(out['plain'][0], truth, size):8.2f}", flush=True)
+        plain_fit, plain_deltas = _fit_and_transfer(plain, landmarks, template)
+        for cut, faces in (("12 islands", islands(plain)), ("triangle soup", np.arange(plain.n_faces))):
+            seamed, original = with_seams(plain, faces)
+            registration, deltas = _fit_and_transfer(seamed, landmarks, template)
+            repeated = np.flatnonzero(np.bincount(original)[original] > 1)
+            order = repeated[np.argsort(original[repeated], kind="stable")]
+            starts = np.flatnonzero(np.diff(original[order], prepend=-1))
+            gap = max(float(np.ptp(deltas[:, order[a:b]], axis=1).max())
+                      for a, b in zip(starts, list(starts[1:]) + [len(order)]))
+            difference = float(np.abs(deltas - plain_deltas[:, original]).max())
+            print(f"{name:9s} {cut:13s} {seamed.n_vertices:8d} {seamed.n_vertices - plain.n_vertices:8d} "
+                  f"{seamed.n_components:5d} {100 * gap / size:13.3f}% {100 * difference / size:10.3f}% "
+                  f"{correspondence_p95(registration, truth, size):8.2f} "
+                  f"{correspondence_p95(plain_fit, truth, size):8.2f}", flush=True)
 
 
 def windings(names, template) -> None:
     from faceapp.core.mesh import Mesh
-    from faceapp.pipeline.register import run_registration
-    from faceapp.pipeline.transfer import transfer_to_target
 
     print(f"\n{'identity':9s} {'winding':18s} {'corr p95':>8s} {'vs consistent':>13s} {'vertices off':>12s}")
     for name in names:
@@ -141,10 +142,7 @@ def windings(names, template) -> None:
         for label, which in turned.items():
             wound = triangles.copy()
             wound[which] = wound[which][:, ::-1]
-            mesh = Mesh.from_triangles(head.vertices, wound)
-            registration = run_registration(mesh, landmarks, template=template)
-            deltas = transfer_to_target(mesh, registration.result.dense, template,
-                                        face_size=registration.result.face_size, quality=False).target_deltas
+            registration, deltas = _fit_and_transfer(Mesh.from_triangles(head.vertices, wound), landmarks, template)
             reference = deltas if reference is None else reference
             off = np.abs(deltas - reference).max(axis=(0, 2)) / size
             print(f"{name:9s} {label:18s} {correspondence_p95(registration, truth, size):8.2f} "
