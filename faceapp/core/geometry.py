@@ -273,6 +273,15 @@ def unique_pairs(pairs) -> tuple[IntArray, IntArray, IntArray]:
     return np.stack([keys // span, keys % span], axis=1), counts, inverse.ravel()
 
 
+def _triangle_edge_keys(f) -> tuple[IntArray, IntArray, IntArray]:
+    """Edge k of every triangle (corners k, k + 1) of (t, 3) triangles ``f``, edge k of all the
+    triangles one block after the other: ((3t,) start vertex, (3t,) end vertex, (3t,) int64 key
+    of the undirected edge, the same for both directions)."""
+    span = np.int64(f.max() + 1) if len(f) else np.int64(1)
+    start, end = f.T.reshape(-1), f[:, [1, 2, 0]].T.reshape(-1)
+    return start, end, np.minimum(start, end) * span + np.maximum(start, end)
+
+
 def consistently_oriented(vertices, triangles) -> IntArray:
     """(t, 3) int: the triangles with their winding made consistent across every shared edge.
 
@@ -289,9 +298,7 @@ def consistently_oriented(vertices, triangles) -> IntArray:
     t = len(f)
     if t < 2:
         return f.copy()
-    start, end = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)          # edge k of triangle i at 3i + k
-    span = np.int64(f.max() + 1)
-    keys = np.minimum(start, end) * span + np.maximum(start, end)
+    start, _, keys = _triangle_edge_keys(f)                          # edge k of triangle i at k t + i
     order = np.argsort(keys, kind="stable")
     ordered = keys[order]
     pair = np.flatnonzero(ordered[1:] == ordered[:-1])
@@ -303,20 +310,20 @@ def consistently_oriented(vertices, triangles) -> IntArray:
     same = start[a] == start[b]                                       # same direction: they disagree
     if not same.any():
         return f.copy()
-    low, high = np.minimum(a // 3, b // 3), np.maximum(a // 3, b // 3)
+    low, high = np.minimum(a % t, b % t), np.maximum(a % t, b % t)
     _, first = np.unique(low * np.int64(t) + high, return_index=True)
     a, b, same = a[first], b[first], same[first]                      # one shared edge per neighbour pair
     n_nodes = t + 1                                                   # node t: one root per patch
-    patches, patch = connected_components(coo_matrix((np.ones(len(a)), (a // 3, b // 3)), shape=(t, t)),
+    patches, patch = connected_components(coo_matrix((np.ones(len(a)), (a % t, b % t)), shape=(t, t)),
                                           directed=False)
     roots = np.unique(patch, return_index=True)[1]
-    rows = np.concatenate([a // 3, np.full(len(roots), t)])
-    cols = np.concatenate([b // 3, roots])
+    rows = np.concatenate([a % t, np.full(len(roots), t)])
+    cols = np.concatenate([b % t, roots])
     graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_nodes, n_nodes)).tocsr()
     _, predecessor = breadth_first_order(graph, t, directed=False, return_predecessors=True)
     parent = predecessor[:t]
     # 1 + (1 when the two triangles of a shared edge disagree), looked up along the tree's edges
-    lookup = coo_matrix((same.astype(np.int8) + 1, (a // 3, b // 3)), shape=(t, t)).tocsr()
+    lookup = coo_matrix((same.astype(np.int8) + 1, (a % t, b % t)), shape=(t, t)).tocsr()
     lookup = lookup + lookup.T
     flip = np.zeros(t, np.int8)
     has_parent = parent < t
@@ -352,9 +359,7 @@ def boundary_edge_flags(triangles) -> BoolArray:
     scan): an edge is a boundary edge when its key occurs once.
     """
     f = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    span = np.int64(f.max() + 1) if len(f) else np.int64(1)
-    start, end = f.T.reshape(-1), f[:, [1, 2, 0]].T.reshape(-1)        # edge k of all triangles, block k
-    keys = np.minimum(start, end) * span + np.maximum(start, end)
+    _, _, keys = _triangle_edge_keys(f)
     ordered = np.sort(keys)
     repeated = ordered[1:] == ordered[:-1]
     once = np.ones(len(ordered), bool)

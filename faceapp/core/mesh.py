@@ -190,8 +190,10 @@ class Mesh:
         first, index = first_of_group[by_appearance], rank[inverse.ravel()]
         colors = None if self.colors is None else self.colors[first]
         normals = None if self.vertex_normals is None else self.vertex_normals[first]
-        return replace(self, vertices=self.vertices[first], face_vertices=index[self.face_vertices],
-                       colors=colors, vertex_normals=normals), index
+        welded = replace(self, vertices=self.vertices[first], face_vertices=index[self.face_vertices],
+                         colors=colors, vertex_normals=normals)
+        welded.__dict__["_welded"] = (welded, None)     # its seams are joined: welding it again is a no-op
+        return welded, index
 
     # ------------------------------------------------------------------ counts and kind
     @property

@@ -362,9 +362,7 @@ def skin_surface(mesh, fitted, template, face_size: float, level=None) -> SkinSu
     low, high = fitted.min(axis=0) - 0.05 * face_size, fitted.max(axis=0) + 0.05 * face_size
     if not np.any(left_out & np.all((welded.vertices >= low) & (welded.vertices <= high), axis=1)):
         return None
-    kept = np.add.reduceat((~left_out[welded.face_vertices]).astype(np.int64), welded.face_offsets[:-1]) \
-        == welded.face_sizes
-    skin = welded.with_faces(kept)
+    skin = welded.with_faces(~left_out[welded.face_vertices[welded.face_offsets[:-1]]])   # a polygon is in one part
     return SkinSurface(skin, int(len(np.unique(welded.components[left_out]))), int(left_out.sum()))
 
 
