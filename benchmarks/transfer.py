@@ -61,10 +61,10 @@ import ground_truth as gt  # noqa: E402
 
 from faceapp.core import quality  # noqa: E402
 from faceapp.core.folds import area_ratio_lookup, unfold_deviations  # noqa: E402
-from faceapp.core.mapping import mesh_movement_map  # noqa: E402
 from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E402
 from faceapp.io.template import load_template  # noqa: E402
-from faceapp.pipeline.transfer import NEAR_FOLDS, lid_closure, unfold_shapes, unfold_target  # noqa: E402
+from faceapp.pipeline.transfer import (NEAR_FOLDS, lid_closure, template_movement_map, unfold_shapes,  # noqa: E402
+                                      unfold_target)
 
 #: method label -> (transfer method, options); a "-abs" suffix adds the absolute expression scale
 METHOD_VARIANTS = {
@@ -217,8 +217,7 @@ def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) 
             wu = time.perf_counter()
             deltas, _ = unfold_shapes(deltas, names, conformed, template, source)      # as the pipeline does
             w1 = time.perf_counter()
-            movement = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
-                                         template_neutral=level.neutral, face_size=case.face_size)
+            movement = template_movement_map(mesh, conformed, template, face_size=case.face_size)
             mapped = movement.apply(deltas, dtype=np.float32)
             w2 = time.perf_counter()
             unfold_target(mesh, mapped, movement, conformed, deltas, level.triangles, names)
@@ -260,8 +259,7 @@ def main(argv=None) -> int:
         truth = Truth(case, template, source, ict)
         conformed, reg_seconds = conformed_of(case, template, args.registration)
         started = time.perf_counter()
-        movement = mesh_movement_map(case.mesh, conformed, level.triangles, opening_sides=level.opening_sides,
-                                     template_neutral=level.neutral, face_size=case.face_size)
+        movement = template_movement_map(case.mesh, conformed, template, face_size=case.face_size)
         map_seconds = time.perf_counter() - started
         frames[case_name] = frame_error(level.neutral, conformed, case.transform[:3, :3])
         for label in methods:

@@ -18,7 +18,10 @@ registration is off by a little. A vertex that projected onto the other side is 
 onto its own side only. On a scan whose fused lips or lids were cut open (``target_sides``), a
 rim vertex's side is known: it lands nowhere on the other side, which then also takes in the
 triangles that move like the other side's loop under the shape that opens it
-(``opening_motion``; near the mouth corners the geometry cannot tell the lips apart).
+(``opening_motion``; near the mouth corners the geometry cannot tell the lips apart). That
+motion also labels the template near the corners, where the lips touch: each vertex goes with
+the lip it moves like, and the triangles that join the two lips there are left to neither, so a
+target vertex takes one lip's motion, not half of each.
 
 Coverage and falloff. A target vertex is on the face when it lands within ``max_distance`` of
 the template (a fraction of the face size) with compatible normals and not beyond the
@@ -361,7 +364,8 @@ def _opening_width(vertices, opening_sides, opening) -> float:
     return float(np.linalg.norm(vertices[upper[0]] - vertices[upper[-1]]))
 
 
-def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio: float = SIDE_RATIO) -> dict:
+def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio: float = SIDE_RATIO,
+                    motion: dict | None = None) -> dict:
     """Template triangles of each lip and lid: {"mouth_upper": (k,) int, ...}.
 
     A vertex belongs to a side when it is clearly (``ratio`` times) geodesically nearer to that
@@ -369,12 +373,17 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
     when two of its corners do. Beyond the corners (and on the outer lips, far from a loop that
     lies deep in the mouth) both sides can be about equally near: with the default
     :data:`SIDE_RATIO` that skin belongs to neither lip or lid; ``ratio=1`` splits the whole
-    neighbourhood into an upper and a lower half, where it is unclear by the plane through the
-    corners that holds the face's forward direction (the lip or lid line continued).
+    neighbourhood into an upper and a lower half, where it is unclear by how the vertex moves
+    under the shape that opens the opening (``motion``: it moves like the nearer loop vertex of
+    one side more than like the other's: near the mouth corners the lower lip goes with the jaw)
+    or, without it, by the plane through the corners that holds the face's forward direction (the
+    lip or lid line continued).
     vertices      : (n, 3) float the conformed template
     triangles     : (t, 3) int
     opening_sides : {"<opening>_upper": (k,) int, "<opening>_lower": (k,) int} loop vertices,
                     corner to corner (the corners belong to both sides)
+    motion        : {opening: (n, 3) float} the deviation of the shape that opens it (jawOpen, a
+                    blink; :func:`faceapp.pipeline.transfer.opening_motion`), or None
     """
     from scipy.sparse.csgraph import dijkstra
 
@@ -403,6 +412,8 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
         across *= np.sign(across @ rise) / max(float(np.linalg.norm(across)), 1e-300)
         above = (vertices - 0.5 * (start + end)) @ across > 0
         near = np.minimum(up, low) <= radius
+        if motion is not None and opening in motion:
+            above = _moves_like_upper(vertices, motion[opening], upper, lower, corners, near, above)
         clear_up = (SIDE_RATIO * up < low) & (up <= radius)
         clear_low = (SIDE_RATIO * low < up) & (low <= radius)
         for side, mine, other, clear, geometric in (("upper", up, low, clear_up, above),
@@ -412,6 +423,22 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
             else:
                 member = (ratio * mine < other) & (mine <= radius)
             out[f"{opening}_{side}"] = np.flatnonzero(member[f].sum(axis=1) >= 2)
+    return out
+
+
+def _moves_like_upper(vertices, motion, upper, lower, corners, near, above) -> BoolArray:
+    """(n,) bool ``above`` with the ``near`` vertices decided by their motion (n, 3): each moves
+    more like its spatially nearest upper loop vertex than like its nearest lower one."""
+    from scipy.spatial import cKDTree
+
+    d = np.asarray(motion, dtype=np.float64)
+    ids = np.flatnonzero(near)
+    gaps = []
+    for loop in (np.setdiff1d(upper, corners), np.setdiff1d(lower, corners)):
+        _, nearest = cKDTree(vertices[loop]).query(vertices[ids])
+        gaps.append(np.linalg.norm(d[ids] - d[loop[nearest]], axis=1))
+    out = above.copy()
+    out[ids] = gaps[0] < gaps[1]
     return out
 
 
@@ -445,10 +472,13 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
                         from the target's own structure (a cut opening: the polygons on each side
                         of the cut); they get that side whatever the geometry says
     opening_motion    : {"mouth": (n, 3) float, ...} the template's deviation of a shape that moves
-                        one side of the opening far more than the other (jawOpen, a blink). A
-                        vertex with a ``target_sides`` side does not land where the template moves
-                        like the other side's loop (near the mouth corners the two lips' triangles
-                        are about as near to either loop, but move apart)
+                        one side of the opening far more than the other (jawOpen, a blink). On a
+                        mesh target it tells the template's two lips apart where they touch: the
+                        skin that is about as near to either loop (near the corners) goes with
+                        the side it moves like, and the triangles that join the lips deep in a
+                        corner (:func:`_torn_triangles`) are neither's, so no target vertex takes
+                        a blend of both lips. A vertex with a ``target_sides`` side does not land
+                        where the template moves like the other side's loop.
     """
     options = options or MappingOptions()
     p = as_finite_points(target_vertices, "target_vertices")
@@ -523,23 +553,28 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
     store(candidates, landing)
 
     # lips and lids: each target vertex near an opening lands on its own side
-    sides = {}
+    sides, torn = {}, {}
     if opening_sides:
         # each opening's neighbourhood split into an upper and a lower half, on the template itself
         shape = q if template_neutral is None else as_finite_points(template_neutral, "template_neutral")
         if shape.shape != q.shape:
             raise ValueError("template_neutral must have the shape of conformed")
-        regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0)
+        # on a mesh, where the lips touch, the template's lips are told apart by how they move (a
+        # cloud's points near the contact are too noisy to take one lip or the other: they blend)
+        motion = opening_motion if target_edges is not None else None
+        regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0, motion=motion)
+        # triangles joining the two lips where they touch (deep in a mouth corner) are neither's
+        torn = _torn_triangles(shape, f, opening_sides, regions, motion) if motion else {}
+        none = np.zeros(0, np.int64)
         sides = _assign_sides(p, normals, tri, q, f, surface.border_edges, opening_sides, regions, options,
                               face_size, target_edges, target_sides)
         # a vertex whose side the target's structure fixes must not land anywhere on the other
         # lip or lid, not only on its half next to the loop: the other side of twice the zone
-        wide = (opening_regions(shape, f, opening_sides, 2.0 * options.opening_zone, ratio=1.0)
+        wide = (opening_regions(shape, f, opening_sides, 2.0 * options.opening_zone, ratio=1.0, motion=motion)
                 if target_sides else regions)
         if target_sides and opening_motion:
             # and where the template moves like one side's loop, it is that side's, whatever the geometry
             moving = _moving_like(shape, f, opening_sides, wide, opening_motion)
-            none = np.zeros(0, np.int64)
             widened = {}
             for name, tris in wide.items():     # the triangles a vertex of the *other* side avoids
                 moves_like_other = moving.get(_other_side(name), none)
@@ -555,8 +590,13 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
             loop = np.union1d(opening_sides[f"{opening}_upper"], opening_sides[f"{opening}_lower"])
             radius = 2.0 * options.opening_zone * _opening_width(q, opening_sides, opening)
             near, _ = cKDTree(q[loop]).query(centroids, k=1, distance_upper_bound=radius)
-            for group, other in ((members[~known], regions[other_name]), (members[known], wide[other_name])):
-                wrong = group[np.isin(tri[group], other)]
+            joining = torn.get(opening, none)
+            for group, other, fixed in ((members[~known], regions[other_name], False),
+                                        (members[known], wide[other_name], True)):
+                # a vertex on a triangle joining the lips lands again too; one that lies on a
+                # template vertex keeps it (its motion is that vertex's) unless its side is known
+                other = np.union1d(other, joining)
+                wrong = group[np.isin(tri[group], other) & (fixed | (bary[group].max(axis=1) < 1.0 - 1e-9))]
                 if len(wrong) == 0:
                     continue
                 # land again on this opening's neighbourhood without the other lip or lid
@@ -591,6 +631,50 @@ def _other_side(name: str) -> str:
     """The other side of an opening's side: "mouth_upper" <-> "mouth_lower"."""
     opening, side = name.rsplit("_", 1)
     return f"{opening}_{'lower' if side == 'upper' else 'upper'}"
+
+
+#: :func:`_torn_triangles`: a triangle whose corners' motions differ by more than this fraction of
+#: the opening loop's largest motion, one corner moving like each side's loop, joins the two sides
+TORN_SPREAD = 0.25
+
+
+def _torn_triangles(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:
+    """{opening: (k,) int the triangles of its ``regions`` that join the two sides}.
+
+    Where the lips touch beyond the loop's corners, the template's triangles span from one lip
+    to the other. Under the shape that opens the opening (``opening_motion[opening]`` (n, 3))
+    such a triangle tears: one corner moves like the nearest upper loop vertex (``clear`` times
+    nearer than like the lower), another like the lower, and they differ by more than
+    :data:`TORN_SPREAD` of the loop's largest motion. A target vertex landing there would take a
+    blend of both lips."""
+    from scipy.spatial import cKDTree
+
+    out = {}
+    for opening, motion in opening_motion.items():
+        up_name, low_name = f"{opening}_upper", f"{opening}_lower"
+        if up_name not in regions or low_name not in regions:
+            continue
+        d = np.asarray(motion, dtype=np.float64)
+        upper = np.asarray(opening_sides[up_name], dtype=np.int64)
+        lower = np.asarray(opening_sides[low_name], dtype=np.int64)
+        zone = np.union1d(regions[up_name], regions[low_name])
+        corners = f[zone]                                                     # (z, 3)
+        ids = np.unique(corners)
+        gaps = []
+        for loop in (upper, lower):
+            _, nearest = cKDTree(shape[loop]).query(shape[ids])
+            gaps.append(np.linalg.norm(d[ids] - d[loop[nearest]], axis=1))
+        like_up = np.zeros(len(shape), bool)
+        like_low = np.zeros(len(shape), bool)
+        like_up[ids] = gaps[0] < clear * gaps[1]
+        like_low[ids] = gaps[1] < clear * gaps[0]
+        moved = d[corners]
+        spread = np.max([np.linalg.norm(moved[:, a] - moved[:, b], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))],
+                        axis=0)
+        scale = float(np.linalg.norm(d[np.union1d(upper, lower)], axis=1).max())
+        torn = like_up[corners].any(axis=1) & like_low[corners].any(axis=1) & (spread > TORN_SPREAD * scale)
+        out[opening] = zone[torn]
+    return out
 
 
 def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:

@@ -247,6 +247,18 @@ def opening_motion(template) -> dict:
     return out
 
 
+def template_movement_map(target: Mesh, conformed, template, *, face_size: float, **options):
+    """:func:`faceapp.core.mapping.mesh_movement_map` from the template's transfer level onto a
+    target: its lip and lid loops, its own neutral, and the motion of the shapes that open them
+    (:func:`opening_motion`). ``options``: the map's other keywords (``options``, ``target_sides``)."""
+    from faceapp.core.mapping import mesh_movement_map
+
+    lvl = template.level(LEVEL)
+    return mesh_movement_map(target, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
+                             template_neutral=lvl.neutral, face_size=face_size,
+                             opening_motion=opening_motion(template), **options)
+
+
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
                        close_lids: bool = True, unfold: bool = True, expression_scale: str = "face", units=None,
@@ -273,7 +285,6 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     apart       : (N,) int: coincident vertices with different labels are not welded (a cut's
                   :attr:`OpeningCut.rims`); default with ``target_sides``: the side of each vertex
     """
-    from faceapp.core.mapping import mesh_movement_map
     from faceapp.core.transfer import prepare_transfer
     from faceapp.core.transfer_settings import DEFAULT_METHOD
 
@@ -300,10 +311,8 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     if welded_index is not None and target_sides:
         target_sides = {name: np.unique(welded_index[np.asarray(ids, dtype=np.int64)])
                         for name, ids in target_sides.items()}
-    movement = mesh_movement_map(surface, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
-                                 template_neutral=lvl.neutral, face_size=face_size, options=mapping_options,
-                                 target_sides=target_sides,
-                                 opening_motion=opening_motion(template) if target_sides else None)
+    movement = template_movement_map(surface, conformed, template, face_size=face_size, options=mapping_options,
+                                     target_sides=target_sides)
     target_deltas = movement.apply(template_deltas, dtype=np.float32)
     fused = fused_openings(surface, movement, conformed, template, face_size)
     t_target = time.perf_counter()
@@ -749,16 +758,12 @@ def cut_target_openings(target: Mesh, conformed, template, *, face_size: float, 
     """
     from dataclasses import replace
 
-    from faceapp.core.mapping import mesh_movement_map
-
     if target.is_points:
         return OpeningCut(target, {})
     lvl = template.level(LEVEL)
     conformed = np.asarray(conformed, dtype=np.float64)
     surface, welded_index = target.welded()
-    movement = mesh_movement_map(surface, conformed, lvl.triangles, opening_sides=lvl.opening_sides,
-                                 template_neutral=lvl.neutral,
-                                 face_size=face_size, options=mapping_options)
+    movement = template_movement_map(surface, conformed, template, face_size=face_size, options=mapping_options)
     if welded_index is not None:        # the sides of a seam's copies decided together
         movement = movement.take(welded_index)
     fv = target.face_vertices.copy()
