@@ -276,3 +276,29 @@ def test_a_vertex_whose_side_is_known_lands_nowhere_on_the_other_lip(level):
     given = declared_upper[np.isin(declared_upper, mapping.sides["mouth_upper"])]
     assert len(given) >= 0.8 * len(declared_upper)
     assert not np.isin(mapping.triangles[given], wide["mouth_lower"]).any()
+
+
+@pytest.mark.slow
+def test_jaw_opening_moves_each_lip_alone_near_the_mouth_corners(level, template):
+    # ICT's lips touch up to the corners, where the template's triangles run from one lip to the
+    # other: a vertex landing there took a blend of both lips (jawOpen off by up to a third of its
+    # largest displacement, two thirds with the fit 0.4% of the face size high). With the motion
+    # of the shape that opens the mouth, each lip's vertices move with their own lip.
+    from faceapp.pipeline.transfer import opening_motion
+
+    mesh = ict_neutral_mesh()
+    upper, lower = ict_lip_sides()
+    lips = np.union1d(upper, lower)
+    true = ict_positions("jawOpen") - mesh.vertices
+    largest = float(np.linalg.norm(true, axis=1).max())
+    jaw = _deviations(level, ["jawOpen"])[0]
+    face_size = float(np.linalg.norm(np.ptp(level.landmark_positions(), axis=0)))
+    for shift in ([0, 0, 0], [0, 0.004, 0], [0, 0, 0.004]):
+        conformed = level.neutral + np.asarray(shift) * face_size
+        worst = {}
+        for label, motion in (("plain", None), ("motion", opening_motion(template))):
+            mapping = mesh_movement_map(mesh, conformed, level.triangles, opening_sides=level.opening_sides,
+                                        template_neutral=level.neutral, face_size=face_size, opening_motion=motion)
+            worst[label] = float(np.linalg.norm(mapping.apply(jaw) - true, axis=1)[lips].max()) / largest
+        assert worst["plain"] > 0.25, "the case does not test anything"
+        assert worst["motion"] < 0.2, (shift, worst)
