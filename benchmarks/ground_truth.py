@@ -101,18 +101,64 @@ FACES = {"A": (11, 1.0), "B": (12, 1.0), "C": (13, 1.0), "D": (14, 1.0), "E": (1
 #: held-out identities (seeds 100..111, typical faces): no default was chosen on them; a change
 #: measured better on the cases of FACES is kept only if it holds here too
 HELDOUT_FACES = {f"H{k}": (100 + k, 1.0) for k in range(12)}
-ALL_FACES = {**FACES, **HELDOUT_FACES}
+#: faces that are not neutral (seeds 200..205, typical identities; no default chosen on them):
+#: name -> (seed, strength, pose). A pose is ICT expression weights ({shape: weight}: in the
+#: template's own shape space) and/or ("jaw", degrees): the jaw rotated open about a hinge
+#: behind and above it, which no weighting of the template's shapes reproduces
+POSED_FACES = {
+    "P0": (200, 1.0, {"jaw": 5.0}),
+    "P1": (201, 1.0, {"jaw": 10.0}),
+    "P2": (202, 1.0, {"jawOpen": 0.4}),
+    "P3": (203, 1.0, {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5}),
+    "P4": (204, 1.0, {"eyeBlink_L": 0.5, "eyeBlink_R": 0.5}),
+    "P5": (205, 1.0, {"jaw": 8.0, "mouthSmile_L": 0.3, "mouthSmile_R": 0.3}),
+}
+ALL_FACES = {**FACES, **HELDOUT_FACES, **{name: spec[:2] for name, spec in POSED_FACES.items()}}
 
 
 @functools.lru_cache(maxsize=None)
 def face(name: str) -> Face:
-    """The identity ``name`` (see :data:`FACES`): neutral + seeded weighted identity modes."""
+    """The identity ``name`` (see :data:`FACES`): neutral + seeded weighted identity modes (and
+    the pose of a :data:`POSED_FACES` face)."""
     seed, strength = ALL_FACES[name]
     neutral, modes = ict_model()
     rng = np.random.default_rng(seed)
     coefficients = np.clip(rng.normal(0.0, 1.0, ICT_IDENTITIES), -2.5, 2.5) * strength
     vertices = neutral.vertices + np.einsum("k,kvd->vd", coefficients, modes)
+    if name in POSED_FACES:
+        vertices = posed(vertices, POSED_FACES[name][2])
     return Face(name, coefficients, vertices)
+
+
+def ict_expression(shape: str) -> np.ndarray:
+    """(26719, 3) float: an ICT expression shape minus the ICT neutral."""
+    from faceapp.io.obj import parse_obj
+
+    folder = shared_data_dir() / "ict-facekit" / "FaceXModel"
+    return parse_obj((folder / f"{shape}.obj").read_text())[0].vertices - ict_model()[0].vertices
+
+
+def posed(vertices, pose: dict) -> np.ndarray:
+    """(n, 3) float: ICT-topology ``vertices`` with ``pose`` (see :data:`POSED_FACES`) applied.
+
+    The jaw turns about the x axis through the top back corner of the region ICT's jawOpen
+    moves (about the jaw joint), each vertex by that region's smoothstep weight (ICT cm, Y up, +Z
+    forward)."""
+    out = np.asarray(vertices, dtype=np.float64).copy()
+    for shape, weight in pose.items():
+        if shape != "jaw":
+            out += weight * ict_expression(shape)
+    if "jaw" in pose:
+        moved = np.linalg.norm(ict_expression("jawOpen"), axis=1)
+        weight = np.clip(moved / np.percentile(moved, 99.5), 0.0, 1.0)
+        weight = weight * weight * (3.0 - 2.0 * weight)
+        region = out[weight > 0.3]
+        hinge = np.array([0.0, region[:, 1].max(), region[:, 2].min()])
+        angle = np.radians(pose["jaw"])
+        c, s = np.cos(angle), np.sin(angle)
+        turn = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        out += weight[:, None] * (((out - hinge) @ turn.T + hinge) - out)
+    return out
 
 
 def true_template_positions(template, vertices) -> dict:
@@ -213,14 +259,33 @@ HELDOUT_CASES = {
          (0.1, 1.0, 30.0)[k % 3] if k % 2 else 1.0, False, "held-out identity")
     for k in range(len(HELDOUT_FACES))
 }
-ALL_CASES = {**CASES, **HELDOUT_CASES}
+#: one case per posed face, re-meshed at 15k vertices, every other one in other units and a
+#: random orientation
+POSED_CASES = {
+    f"posed{k}_{label}" + ("_rot" if k % 2 else ""):
+        (f"P{k}", ("mesh", 15_000), f"random:{60 + k}" if k % 2 else None, 10.0 if k % 2 else 1.0, False,
+         f"not neutral: {description}")
+    for k, (label, description) in enumerate((("jaw5", "jaw turned 5 degrees open"),
+                                              ("jaw10", "jaw turned 10 degrees open"),
+                                              ("jawopen", "jawOpen 0.4"), ("smile", "smile 0.5"),
+                                              ("blink", "eyes half closed (blink 0.5)"),
+                                              ("jaw8smile", "jaw turned 8 degrees, smile 0.3")))
+}
+ALL_CASES = {**CASES, **HELDOUT_CASES, **POSED_CASES}
 
 QUICK_CASES = ("remesh20k_B", "points_A", "stretch_y_A", "scale0.01_B_rot", "lmnoise_C")
 
 
-def case_names(quick: bool = False, heldout: bool = False) -> list[str]:
-    """The cases' names: every case of :data:`CASES` (or the quick subset), then the held-out ones."""
-    return list(QUICK_CASES if quick else CASES) + (list(HELDOUT_CASES) if heldout else [])
+def case_names(quick: bool = False, heldout: bool = False, posed: bool = False) -> list[str]:
+    """The cases' names: every case of :data:`CASES` (or the quick subset), then the held-out
+    ones, then the posed ones."""
+    return (list(QUICK_CASES if quick else CASES) + (list(HELDOUT_CASES) if heldout else [])
+            + (list(POSED_CASES) if posed else []))
+
+
+def is_posed(name: str) -> bool:
+    """Whether case ``name`` is one of the posed faces' (:data:`POSED_CASES`)."""
+    return name in POSED_CASES
 
 
 def is_heldout(name: str) -> bool:

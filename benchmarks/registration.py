@@ -1,14 +1,16 @@
 """Registration benchmark: accuracy and speed on ground-truth faces, trimesh side by side, shared targets.
 
     python benchmarks/registration.py [--quick] [--cases a,b] [--no-trimesh] [--no-shared]
-                                      [--no-heldout] [--trimesh-cases a,b] [--repeat N]
+                                      [--no-heldout] [--no-posed] [--trimesh-cases a,b] [--repeat N]
                                       [--option key=value ...]
 
 Prints one table. Rows:
 
 - ``gt``: every ground-truth case of :mod:`ground_truth` (``--quick``: its quick subset), then
   (unless ``--no-heldout`` or ``--quick``) its 12 held-out identities, summed up as their own
-  group: no default was chosen on them, so they show what a face not seen here gets;
+  group: no default was chosen on them, so they show what a face not seen here gets; then
+  (unless ``--no-posed`` or ``--quick``) 6 faces that are not neutral (``ground_truth.POSED_FACES``:
+  parted lips, a jaw turned open, a smile, half-closed eyes), the "posed" group;
   correspondence error (conformed dense vertex vs its true position: mean, p95), surface fit
   error (template -> target: mean, p95, max), all as % of face size; flipped triangles (and
   those of the true positions: some ICT identities fold a triangle at a mouth corner);
@@ -90,18 +92,20 @@ def _group(case) -> str:
         return "stretched"
     if ground_truth.is_heldout(case.name):
         return "held-out"
+    if ground_truth.is_posed(case.name):
+        return "posed"
     return "clouds" if case.kind == "points" else "meshes"
 
 
 def print_groups(rows) -> None:
     """Mean correspondence p95 (all vertices / inner face) of faceapp's rows per goal group."""
-    goals = {"meshes": 1.0, "clouds": 2.0, "stretched": 2.0, "held-out": 1.0}
+    goals = {"meshes": 1.0, "clouds": 2.0, "stretched": 2.0, "held-out": 1.0, "posed": 1.0}
     for group, goal in goals.items():
         corr = [r["corr"] for r in rows if r.get("group") == group and "corr" in r]
         if corr:
             p95 = [100 * c["p95"] for c in corr]
             inner = [100 * c["inner_p95"] for c in corr]
-            goal_text = f"goal p95 <= {goal:.0f}" + (" (the meshes')" if group == "held-out" else "")
+            goal_text = f"goal p95 <= {goal:.0f}" + (" (the meshes')" if group in ("held-out", "posed") else "")
             print(f"{group:9s} ({len(corr):2d} cases): corr p95 mean {np.mean(p95):.2f} ({min(p95):.2f}-{max(p95):.2f}), "
                   f"inner p95 mean {np.mean(inner):.2f} ({min(inner):.2f}-{max(inner):.2f}); {goal_text}")
 
@@ -260,6 +264,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-trimesh", action="store_true", help="skip trimesh's nricp_amberg/nricp_sumner")
     parser.add_argument("--no-shared", action="store_true", help="skip the shared targets")
     parser.add_argument("--no-heldout", action="store_true", help="skip the held-out identities' cases")
+    parser.add_argument("--no-posed", action="store_true", help="skip the posed faces' cases")
     parser.add_argument("--repeat", type=int, default=5,
                         help="runs of faceapp and of trimesh on the trimesh cases; times are the fastest run's")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -276,7 +281,8 @@ def main(argv=None) -> int:
         key, _, value = item.partition("=")
         options = replace(options, **{key: json.loads(value)})
     names = (args.cases.split(",") if args.cases
-             else ground_truth.case_names(args.quick, heldout=not (args.quick or args.no_heldout)))
+             else ground_truth.case_names(args.quick, heldout=not (args.quick or args.no_heldout),
+                                          posed=not (args.quick or args.no_posed)))
     trimesh_cases = (args.trimesh_cases.split(",") if args.trimesh_cases
                      else TRIMESH_CASES[:2] if args.quick else TRIMESH_CASES)
     rows = []

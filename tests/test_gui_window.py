@@ -297,7 +297,8 @@ def test_the_viewport_is_interactive_even_after_off_screen_rendering(qtbot, monk
 
 def test_the_fit_parameters_choose_the_head_or_the_face_mask(window, qtbot):
     """The fit panel's head check box is the registration's coarse extent, both ways; its holes
-    check box is whether openings are matched onto the target's holes."""
+    check box is whether openings are matched onto the target's holes; its expression box whether
+    a face that is not neutral is fitted from the template posed like it."""
     panel = window.fit_panel
     assert window.project.options.coarse_extent == "head" and panel.head_check.isChecked()
     qtbot.mouseClick(panel.head_check, Qt.MouseButton.LeftButton)
@@ -308,8 +309,14 @@ def test_the_fit_parameters_choose_the_head_or_the_face_mask(window, qtbot):
     # on its box (the widget spans the form's width, its middle can be past the label)
     qtbot.mouseClick(panel.holes_check, Qt.MouseButton.LeftButton, pos=QPoint(8, panel.holes_check.height() // 2))
     assert not window.project.options.match_openings and not panel.holes_check.isChecked()
+    # the expression box: a face that is not neutral fitted from the template posed like it
+    assert window.project.options.expression_rest and panel.expression_check.isChecked()
+    qtbot.mouseClick(panel.expression_check, Qt.MouseButton.LeftButton,
+                     pos=QPoint(8, panel.expression_check.height() // 2))
+    assert not window.project.options.expression_rest and not panel.expression_check.isChecked()
     panel.reset_options()
     assert window.project.options.match_openings and panel.holes_check.isChecked()
+    assert window.project.options.expression_rest and panel.expression_check.isChecked()
     assert window.project.dirty                         # an options change is a change to save
     with DialogAnswer(QMessageBox.StandardButton.Discard) as answers:
         window.close()

@@ -838,3 +838,35 @@ def test_a_head_with_eyes_and_teeth_is_fitted_again_to_its_skin(qtbot, tmp_path,
         assert left_out["parts"] >= 40 and panel.progress.value() == 100
     finally:
         close_window(win)
+
+
+def test_a_face_with_its_jaw_open_is_fitted_from_the_template_posed_like_it(qtbot, tmp_path):
+    """A face whose jaw is turned 10 degrees open: after the fit the Fit panel says the face is
+    not neutral and which expression the template was posed with."""
+    import sys
+
+    from faceapp.core.landmarks import LandmarkSet
+    from faceapp.io.landmarks import write_landmarks
+    from faceapp.io.meshes import save_mesh
+    from faceapp.io.template import load_template
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import ground_truth
+
+    template = load_template()
+    case = ground_truth.make_case("posed1_jaw10_rot", template)
+    target = tmp_path / "open-jaw.ply"
+    save_mesh(case.mesh, target)
+    landmarks = write_landmarks(tmp_path / "open-jaw.landmarks.json",
+                                LandmarkSet(tuple(template.landmark_names), case.landmarks))
+    win = MainWindow(recovery_dir=tmp_path / "recovery")
+    win.show()
+    QTest.qWaitForWindowExposed(win)
+    try:
+        assert win.open_file(target) and win.load_landmarks(landmarks)
+        fit_watching_progress(win)
+        rest = win.project.results.report["registration"]["rest_expression"]
+        assert rest["applied"] and rest["weights"]["jawOpen"] > 0.15
+        assert "The face is not neutral: fitted from the template posed like it (jawOpen" in win.fit_panel.summary.text()
+    finally:
+        close_window(win)

@@ -46,6 +46,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from faceapp.core.correspondence import SurfaceIndex, compatible_matches, match_openings
+from faceapp.core.expression_rest import RestExpression, estimate_rest_expression, posed_template
 from faceapp.core.geometry import VertexNormals, triangle_edges, vertex_normals
 from faceapp.core.rigid import (Affine, Similarity, adaptive_rest_fraction, affine_icp, blended_placement, scaled_icp,
                                 similarity_from_points)
@@ -189,6 +190,10 @@ class RegistrationOptions:
                          and the face mask alone, and the one closer to the target kept (brucewick
                          with proposed landmarks, coverage 0.26: 0.48% with the mask, 0.26% with the
                          head; suzanne: the mask). None: the threshold alone decides
+    expression_rest    : read the target's own expression off its landmarks and fit the template
+                         posed like it (:mod:`faceapp.core.expression_rest`; ADR 0003 round 9): a
+                         face with parted lips, a smile or half-closed eyes is fitted as well as a
+                         neutral one; a neutral face gets no or a trace of an expression
     head_max_distance  : the head's longest accepted match (fraction of the face size; the face
                          levels keep ``max_distance``). Measured 0.05 / 0.08 / 0.12 for every level:
                          ground truth better (scale100_D_zup p95 2.06 / 1.42 / 1.53%, the stretched
@@ -290,6 +295,7 @@ class RegistrationOptions:
     head_max_distance: float = 0.12
     head_min_coverage: float = 0.3
     head_unsure: tuple[float, float] | None = (0.1, 0.5)
+    expression_rest: bool = True
 
     def __post_init__(self):
         if self.smoothness not in SMOOTHNESS_TERMS:
@@ -390,6 +396,9 @@ class RegistrationResult:
                           (fraction of the face size) with and without the head: {"head", "face"}
     matched_openings    : the template openings (of ``mouth``, ``eye_L``, ``eye_R``) the dense fit
                           ended matched onto a hole of the target (``options.match_openings``)
+    rest_expression     : the target's own expression read off its landmarks
+                          (``options.expression_rest``; None when off); when ``applied``, ``dense``
+                          and ``coarse`` are the template posed with its weights, fitted
     """
 
     dense: FloatArray
@@ -407,6 +416,7 @@ class RegistrationResult:
     head_fitted: bool = False
     head_choice: dict | None = None
     matched_openings: tuple[str, ...] = ()
+    rest_expression: RestExpression | None = None
 
 
 def landmark_confidence_weights(confidence, floor: float = 0.1, scale: float = 1.0, placed=None) -> FloatArray:
@@ -1098,17 +1108,25 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
     face_size = _face_size(landmarks)
     if face_size <= 0:
         raise ValueError("the target landmarks are all at one point")
+    if landmark_weights is not None:
+        landmark_weights = np.asarray(landmark_weights, dtype=np.float64).reshape(-1)
+        if (landmark_weights.shape != (len(landmarks),) or not np.isfinite(landmark_weights).all()
+                or (landmark_weights < 0).any() or landmark_weights.sum() <= 0):
+            raise ValueError(f"landmark_weights must be {len(landmarks)} non-negative numbers, not all zero")
+    rest_expression = None
+    if options.expression_rest:
+        # a face scanned or modelled with an expression: the template posed like it is the rest
+        rest_expression = estimate_rest_expression(coarse, landmarks, landmark_weights)
+        if rest_expression.applied:
+            template = posed_template(template, rest_expression.weights)
+            coarse, dense = template.coarse, template.dense
+        options = replace(options, expression_rest=False)
     coarse_neutral = np.asarray(coarse.neutral, dtype=np.float64)
     coarse_triangles = np.asarray(coarse.triangles, dtype=np.int64)
     coarse_normals = vertex_normals(coarse_neutral, coarse_triangles)
     template_landmarks = coarse.landmark_positions()
 
     # rigid: closed form on the landmarks, orientation check, scaled ICP on the surface
-    if landmark_weights is not None:
-        landmark_weights = np.asarray(landmark_weights, dtype=np.float64).reshape(-1)
-        if (landmark_weights.shape != (len(landmarks),) or not np.isfinite(landmark_weights).all()
-                or (landmark_weights < 0).any() or landmark_weights.sum() <= 0):
-            raise ValueError(f"landmark_weights must be {len(landmarks)} non-negative numbers, not all zero")
     similarity = similarity_from_points(template_landmarks, landmarks, landmark_weights)
     rigid_distance = options.rigid_max_distance * face_size
     index, flipped = _orient(index, similarity.apply(coarse_neutral), similarity.apply_vectors(coarse_normals),
@@ -1171,7 +1189,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
         clock.pause()
         result = yield from _closer_of_head_and_face(index, target_landmarks, template, options, landmark_weights,
                                                      face_size)
-        return replace(result, head_coverage=head_coverage, flipped_normals=flipped)
+        return replace(result, head_coverage=head_coverage, flipped_normals=flipped, rest_expression=rest_expression)
     use_head = use_head and head_coverage >= options.head_min_coverage
     level = template.head if use_head else coarse
     level_neutral = np.asarray(level.neutral, dtype=np.float64)
@@ -1253,7 +1271,7 @@ def register_iter(index: SurfaceIndex, target_landmarks, template, options: Regi
                               iterations=iterations, timings_s=timings, landmark_residuals=residuals,
                               face_size=face_size, flipped_normals=flipped, residual=residual,
                               rest_fraction=rest_fraction, head_coverage=head_coverage, head_fitted=use_head,
-                              matched_openings=matched)
+                              matched_openings=matched, rest_expression=rest_expression)
 
 
 def _closer_of_head_and_face(index, target_landmarks, template, options, landmark_weights, face_size: float):

@@ -22,6 +22,7 @@ from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QComboBox, QDoubleS
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
 from faceapp.gui.expression_panel import opening_names
+from faceapp.pipeline.register import rest_expression_text
 from faceapp.gui.workers import error_text, start_worker
 
 #: the viewport shows the deforming template at most this often (seconds): every iteration
@@ -172,6 +173,12 @@ class FitPanel(QWidget):
                                     "place them. Scans and point clouds have no such holes.")
         self.holes_check.toggled.connect(self._from_widgets)
         form.addRow(self.holes_check)
+        self.expression_check = QCheckBox("Fit a face that is not neutral from the template posed like it")
+        self.expression_check.setToolTip("Parted lips, a smile or half-closed eyes are read off the landmarks and "
+                                         "the template is posed like them before the fit (when they explain "
+                                         "the landmarks well); off: always from the neutral template")
+        self.expression_check.toggled.connect(self._from_widgets)
+        form.addRow(self.expression_check)
         self.smoothness = QComboBox()
         from faceapp.core.nonrigid import SMOOTHNESS_TERMS
 
@@ -251,6 +258,7 @@ class FitPanel(QWidget):
             self.dense_check.setChecked(options.dense)
             self.head_check.setChecked(options.coarse_extent == "head")
             self.holes_check.setChecked(options.match_openings)
+            self.expression_check.setChecked(options.expression_rest)
             self.smoothness.setCurrentText(options.smoothness)
             self.coarse_table.set_schedule(options.coarse_schedule)
             self.dense_table.set_schedule(options.dense_schedule)
@@ -264,7 +272,8 @@ class FitPanel(QWidget):
             return
         values = {"dense": self.dense_check.isChecked(), "smoothness": self.smoothness.currentText(),
                   "coarse_extent": "head" if self.head_check.isChecked() else "face",
-                  "match_openings": self.holes_check.isChecked()}
+                  "match_openings": self.holes_check.isChecked(),
+                  "expression_rest": self.expression_check.isChecked()}
         try:
             values["coarse_schedule"] = self.coarse_table.schedule()
             values["dense_schedule"] = self.dense_table.schedule()
@@ -344,6 +353,9 @@ class FitPanel(QWidget):
         if registration.get("matched_openings"):
             lines.append(f"Matched onto the target's holes: the {opening_names(registration['matched_openings'])} "
                          "(their edges hold the template's lids and lips)")
+        expression = rest_expression_text(registration)
+        if expression:
+            lines.append(expression[0].upper() + expression[1:])
         residuals = registration.get("landmark_residuals") or {}
         if residuals:
             lines.append(f"Landmark residual: mean {100 * residuals['mean']:.2f}%, worst {residuals['worst']}")

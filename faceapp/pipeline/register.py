@@ -199,6 +199,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
+    from faceapp.core.expression_rest import rest_template
     from faceapp.core.landmarks import SOURCE_USER
     from faceapp.core.nonrigid import RegistrationOptions, landmark_confidence_weights, register_iter
     from faceapp.core.steps import restepped
@@ -251,8 +252,11 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
                                                                reach=options.max_distance * size)
         if back_covered.any():
             reverse = metrics.error_summary(back[back_covered], size)
-    flipped = metrics.flipped_triangles(template.dense.neutral, result.dense, template.dense.triangles)
-    rest = result.affine.apply(np.asarray(template.dense.neutral, dtype=np.float64))
+    # folds and deformation against the rest the fit started from (the template posed like the
+    # target's own expression, when it has one: the expression's own shape is not the fit's)
+    rest_neutral = np.asarray(rest_template(template, result.rest_expression).dense.neutral, dtype=np.float64)
+    flipped = metrics.flipped_triangles(rest_neutral, result.dense, template.dense.triangles)
+    rest = result.affine.apply(rest_neutral)
     moved = np.linalg.norm(result.dense - rest, axis=1) / size
     deformation = {"median": float(np.median(moved)), "p95": float(np.percentile(moved, 95))}
     metrics_seconds = time.perf_counter() - t0
@@ -302,6 +306,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             "matched_openings": list(result.matched_openings),
             "parts_left_out": None if skin is None else {"parts": skin.parts, "vertices": skin.vertices,
                                                          "about": SKIN_ABOUT},
+            "rest_expression": None if result.rest_expression is None else result.rest_expression.as_json(),
             "iterations": dict(result.iterations),
             "face_size": size,
             "fit_error": fit,
@@ -323,6 +328,17 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     }
     return TargetRegistration(result=result, template_errors=errors, covered=covered, report=report,
                               target_errors=back, target_covered=back_covered)
+
+
+def rest_expression_text(registration_report: dict) -> str | None:
+    """One line on the target's own expression the fit started from (``report["registration"]``),
+    or None for a face fitted from the neutral template."""
+    rest = registration_report.get("rest_expression")
+    if not rest or not rest.get("applied"):
+        return None
+    shapes = ", ".join(f"{name} {weight:.2f}" for name, weight in rest["weights"].items())
+    return (f"the face is not neutral: fitted from the template posed like it ({shapes}; it explains "
+            f"{100 * (1 - rest['residual_ratio']):.0f}% of the landmarks' departure from the neutral template)")
 
 
 #: RegistrationStep.fit of the second fit's steps: (number, count, what it fits)

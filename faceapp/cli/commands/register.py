@@ -6,7 +6,8 @@ template conformed to the target, template vertex order), ``conformed_coarse.ply
 ``template_neutral.ply`` (the template's own neutral, same vertex order), ``fit_error.npy``
 (per conformed vertex: distance to the target, target units) and ``report.json`` (target,
 landmarks, registration: iterations, fit error as fractions of face size, flipped triangles,
-status, warnings; timings). ``--landmarks auto`` proposes the landmarks first
+the target's own expression the fit started from (``rest_expression``), status, warnings;
+timings). ``--landmarks auto`` proposes the landmarks first
 (:func:`faceapp.pipeline.propose.resolve_landmarks`); the report's ``landmarks`` then records
 the method, each landmark's source ("detector+fit", "fit", "geometry") and confidence, and the flagged
 ones. Exit code 0 also for a fit flagged ``"status": "failed"`` (the report and the printed
@@ -30,6 +31,9 @@ def configure(parser) -> None:
     parser.add_argument("--smoothness", choices=("bending", "membrane", "edge_length"), default=None,
                         help="smoothness term (default: bending)")
     parser.add_argument("--coarse-only", action="store_true", help="skip the dense level")
+    parser.add_argument("--neutral-rest", action="store_true",
+                        help="always fit from the neutral template (default: a face with parted lips, a smile or "
+                             "half-closed eyes is fitted from the template posed like it)")
     parser.add_argument("--json", action="store_true", help="print the report instead of a summary")
 
 
@@ -42,7 +46,7 @@ def run(args) -> int:
     from faceapp.io.meshes import load_mesh
     from faceapp.io.template import load_template
     from faceapp.pipeline.propose import landmark_report, proposal_surface, resolve_landmarks
-    from faceapp.pipeline.register import run_registration, write_registration
+    from faceapp.pipeline.register import rest_expression_text, run_registration, write_registration
 
     started = time.perf_counter()
     template = load_template()
@@ -57,6 +61,8 @@ def run(args) -> int:
         options = replace(options, smoothness=args.smoothness)
     if args.coarse_only:
         options = replace(options, dense=False)
+    if args.neutral_rest:
+        options = replace(options, expression_rest=False)
 
     def log(step):
         residual = "-" if step.residual != step.residual else f"{100 * step.residual:.3f}%"
@@ -82,6 +88,9 @@ def run(args) -> int:
           f"dense {t['nonrigid_dense']:.2f})")
     if reg.get("matched_openings"):
         print(f"openings matched onto the target's holes: {', '.join(reg['matched_openings'])}")
+    expression = rest_expression_text(reg)
+    if expression:
+        print(expression)
     if reg.get("parts_left_out"):
         left_out = reg["parts_left_out"]
         print(f"fitted again to the skin alone: {left_out['parts']} separate parts (eyeballs, teeth, lashes...; "
