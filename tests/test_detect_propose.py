@@ -244,3 +244,23 @@ def test_cli_without_a_face_falls_back_and_flags_everything(tmp_path, capsys, te
     landmarks = read_landmarks(out, known_names=template.landmark_names)
     assert landmarks.sources == ("fit",) * 44
     assert landmarks.confidence.max() < 0.5
+
+
+@pytest.mark.slow
+def test_a_face_found_upside_down_is_turned_the_right_way_up(template):
+    """A face with its jaw open and smiling, in a random orientation: the view search first finds
+    it upside down (the open mouth read as eyes; every landmark then 50-80% of the face size off,
+    and the geometric check agreed). The kept view turned over detects better and is kept."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import ground_truth
+
+    from faceapp.pipeline.propose import propose_landmarks
+
+    case = ground_truth.make_case("posed5_jaw8smile_rot", template)
+    proposal = propose_landmarks(case.mesh, template=template)
+    errors = np.linalg.norm(proposal.positions - case.true_landmarks, axis=1) / case.face_size
+    assert any("found upside down" in line for line in proposal.report), proposal.report
+    assert np.median(errors) < 0.01 and errors.max() < 0.03

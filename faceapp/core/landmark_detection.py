@@ -387,7 +387,9 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
        (:func:`refine_estimate`): looking along the estimated face normal, roll corrected,
        zoomed onto the face;
     3. the search stops at the first refined view of ``good_enough`` quality, else keeps the
-       best after all candidates (at most ``max_views`` renderings);
+       best after all candidates (at most ``max_views`` renderings); the kept view is also
+       observed upside down, and kept that way when it detects better (a face with an open
+       mouth can be found upside down);
     4. the kept view and ``jitter_views`` views turned by ``jitter_degrees`` around it are
        merged (:func:`view_consensus`); their spread measures how well each point is
        determined (measured: 2 turned views, left and right, are as accurate as 4 and the
@@ -441,6 +443,16 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
                  f"best face score {best_seen.observation.score:.2f}, frontality {best_seen.frontality:.2f}")
         raise NoFaceFoundError(f"no confident face in {views} rendered views ({found})")
     chosen, first = best
+    # a face can be found upside down (an open mouth read as eyes): the kept view turned over
+    # shows the face the right way up, which the detector then rates higher
+    turned = observer(_turn_view(chosen.observation.view, chosen.observation.view.forward, np.pi))
+    views += 1
+    if turned is not None:
+        other = estimate_view(turned, surface, canonical)
+        if other.quality > chosen.quality:
+            log.append(f"the view upside down scores higher ({other.observation.score:.3f}, frontality "
+                       f"{other.frontality:.3f}): the face was found upside down; kept turned over")
+            chosen, first = other, None
     log.append(f"kept: score {chosen.observation.score:.3f} frontality {chosen.frontality:.3f} after {views} views")
     positions, normals, spread, used = view_consensus(observer, chosen, surface, canonical, size,
                                                       angle_degrees=jitter_degrees, turns=jitter_views)
