@@ -101,3 +101,11 @@ def test_faceapp_register_fits_a_face_with_its_jaw_open(template, tmp_path, caps
         else:
             assert report["rest_expression"] is None and "not neutral" not in printed
     assert p95["posed"] < 0.75 * p95["neutral"], p95
+    # the whole job says it too, and --neutral-rest reaches its registration
+    assert main(["run", str(target), "--landmarks", str(lm), "--out", str(tmp_path / "job"), "--export", "curves"]) == 0
+    assert "the face is not neutral" in capsys.readouterr().out
+    assert main(["run", str(target), "--landmarks", str(lm), "--out", str(tmp_path / "job2"), "--export", "curves",
+                 "--neutral-rest"]) == 0
+    assert "not neutral" not in capsys.readouterr().out
+    report = json.loads((tmp_path / "job2" / "report.json").read_text())
+    assert report["registration"]["rest_expression"] is None

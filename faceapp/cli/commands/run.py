@@ -93,6 +93,9 @@ def configure(parser) -> None:
     parser.add_argument("--frames", type=_positive_int, default=None, help="override the clips' frame count")
     parser.add_argument("--mode", choices=("indirect", "direct"), default="indirect",
                         help="animation: blend transferred AUs (indirect) or transfer every frame (direct)")
+    parser.add_argument("--neutral-rest", action="store_true",
+                        help="always fit from the neutral template (default: a face with parted lips, a smile or "
+                             "half-closed eyes is fitted from the template posed like it)")
     parser.add_argument("--log", action="store_true", help="print one line per registration iteration")
     parser.add_argument("--json", action="store_true", help="print the report instead of a summary")
 
@@ -101,13 +104,16 @@ def run(args) -> int:
     import json
     import sys
 
+    from faceapp.core.nonrigid import RegistrationOptions
     from faceapp.pipeline.job import JobSettings, run_job
 
     settings = JobSettings(target=args.target, out_dir=args.out, landmarks=args.landmarks, method=args.method,
                            cut_openings=args.cut_openings, unfold=not args.no_unfold,
                            expression_scale=args.expression_scale, units=args.units, emotions=args.emotions,
                            emotions_file=args.emotions_file, exports=tuple(args.export), fps=args.fps,
-                           frames=args.frames, mode=args.mode)
+                           frames=args.frames, mode=args.mode,
+                           registration_options=(RegistrationOptions(expression_rest=False) if args.neutral_rest
+                                                 else None))
     last = {"stage": None}
 
     def progress(event):
@@ -149,6 +155,11 @@ def summary_lines(report: dict, out: str) -> str:
              f"{flips.get('total', 0)} flipped triangles in {flips.get('shapes_with_flips', 0)} shapes; "
              f"exported {', '.join(report.get('settings', {}).get('exports', []))} "
              f"in {timings.get('total', 0):.1f} s"]
+    from faceapp.pipeline.register import rest_expression_text
+
+    expression = rest_expression_text(reg)
+    if expression:
+        lines.append(expression)
     cut = transfer.get("cut_openings") or {}
     for opening, entry in quality.get("openings", {}).items():
         if entry.get("fused") and not cut.get(opening, {}).get("cut_vertices"):
