@@ -109,3 +109,29 @@ def test_faceapp_register_fits_a_face_with_its_jaw_open(template, tmp_path, caps
     assert "not neutral" not in capsys.readouterr().out
     report = json.loads((tmp_path / "job2" / "report.json").read_text())
     assert report["registration"]["rest_expression"] is None
+
+
+@pytest.mark.slow
+def test_expressions_go_onto_the_faces_own_pose(template):
+    """On a face with its jaw turned 8 degrees open (ICT's topology, so every vertex's true
+    expression is known: ICT adds its shapes to any face), the shapes transferred from the
+    template posed like the face are far closer to the truth than from the neutral template."""
+    from faceapp.pipeline.register import run_registration
+    from faceapp.pipeline.transfer import transfer_to_target
+
+    face = ground_truth.posed(ground_truth.face("H1").vertices, {"jaw": 8.0})
+    mesh = ground_truth._head_mesh(face)
+    landmarks = LandmarkSet(template.landmark_names, face[np.asarray(template.landmark_ict_vertices)])
+    registration = run_registration(mesh, landmarks, template=template)
+    rest = registration.result.rest_expression
+    assert rest.applied
+    shapes = ("jawOpen", "mouthSmile_L", "mouthFunnel", "eyeBlink_R", "browInnerUp_L")
+    truth = np.stack([ground_truth.ict_expression(s)[:mesh.n_vertices] for s in shapes])
+    error = {}
+    for label, given in (("posed", rest), ("neutral", None)):
+        result = transfer_to_target(mesh, registration.result.dense, template, face_size=registration.result.face_size,
+                                    quality=False, aus=False, rest=given)
+        moved = np.stack([result.delta(s) for s in shapes])
+        face_vertices = result.movement.on_face
+        error[label] = float(np.linalg.norm(moved - truth, axis=2)[:, face_vertices].mean())
+    assert error["posed"] < 0.8 * error["neutral"], error

@@ -868,5 +868,17 @@ def test_a_face_with_its_jaw_open_is_fitted_from_the_template_posed_like_it(qtbo
         rest = win.project.results.report["registration"]["rest_expression"]
         assert rest["applied"] and rest["weights"]["jawOpen"] > 0.15
         assert "The face is not neutral: fitted from the template posed like it (jawOpen" in win.fit_panel.summary.text()
+        # the expressions the window shows are taken from the template posed the same way
+        wait_until(lambda: win.transfer is not None and not win.transfer_running, timeout=120)
+        from faceapp.core.expression_rest import posed_template
+
+        from faceapp.core.rigid import similarity_from_points
+
+        used = win.transfer.transfer.source_neutral       # the source, moved into the target's frame
+
+        def apart(source):
+            return np.abs(similarity_from_points(source, used).apply(source) - used).max()
+
+        assert apart(posed_template(template, rest["weights"]).dense.neutral) < 1e-6 < apart(template.dense.neutral)
     finally:
         close_window(win)

@@ -135,9 +135,21 @@ def posed_template(template, weights: dict):
     return replace(template, **levels)
 
 
-def rest_template(template, rest: RestExpression | None):
-    """The template a registration fitted: posed with ``rest`` when it was applied, else as it is."""
-    return posed_template(template, rest.weights) if rest is not None and rest.applied else template
+def applied_weights(rest) -> dict:
+    """{shape: weight} the registration posed the template with ({} when it fitted the neutral):
+    ``rest`` is a :class:`RestExpression`, its :meth:`RestExpression.as_json` dict (a report's
+    ``registration.rest_expression``) or None."""
+    if rest is None:
+        return {}
+    if isinstance(rest, RestExpression):
+        return dict(rest.weights) if rest.applied else {}
+    return dict(rest.get("weights") or {}) if rest.get("applied") else {}
+
+
+def rest_template(template, rest):
+    """The template a registration fitted: posed like the target when ``rest`` (see
+    :func:`applied_weights`) was applied, else the template itself."""
+    return posed_template(template, applied_weights(rest))
 
 
 def expression(level, weights: dict) -> FloatArray:

@@ -35,7 +35,9 @@ def registration_of(results):
 
     from faceapp.pipeline.register import TargetRegistration
 
-    result = SimpleNamespace(dense=results.conformed, coarse=results.conformed_coarse, face_size=results.face_size)
+    rest = (results.report or {}).get("registration", {}).get("rest_expression")
+    result = SimpleNamespace(dense=results.conformed, coarse=results.conformed_coarse, face_size=results.face_size,
+                             rest_expression=rest)
     return TargetRegistration(result=result, template_errors=results.template_errors, covered=results.covered,
                               report=results.report)
 

@@ -27,16 +27,18 @@ SLIDER_STEPS = 100
 SIDE_NAMES = {"L": "left", "R": "right", "both": "both"}
 
 
-def transfer_job(mesh, conformed, template, face_size: float, settings=None):
+def transfer_job(mesh, conformed, template, face_size: float, settings=None, rest=None):
     """Transfer every source shape and AU onto ``mesh`` with ``settings`` (a TransferSettings;
     None: the defaults), cutting its fused lips and lids open first when they say so (a
-    worker-thread job); returns (TargetTransfer, OpeningCut: the mesh the expressions are on)."""
+    worker-thread job); ``rest``: the fit report's ``rest_expression`` (the target's own
+    expression the template was posed with). Returns (TargetTransfer, OpeningCut: the mesh the
+    expressions are on)."""
     from faceapp.pipeline.transfer import transfer_to_opened_target
 
     settings = settings or TransferSettings()
     return transfer_to_opened_target(mesh, conformed, template, face_size=face_size,
                                      cut_openings=settings.cut_openings, method=settings.method,
-                                     unfold=settings.unfold, quality=False)
+                                     unfold=settings.unfold, quality=False, rest=rest)
 
 
 def opening_names(openings) -> str:

@@ -159,26 +159,20 @@ class FitPanel(QWidget):
 
         box = QGroupBox("Parameters")
         form = QFormLayout(box)
-        self.dense_check = QCheckBox("Fit the dense level after the coarse one")
-        self.dense_check.toggled.connect(self._from_widgets)
-        form.addRow(self.dense_check)
-        self.head_check = QCheckBox("Fit the whole head first (ears, jaw line and skull place the face's rim)")
-        self.head_check.setToolTip("The coarse stage's stiff steps fit the template's head level, then the face "
-                                   "alone; off: the face mask only (e.g. for a face-only scan)")
-        self.head_check.toggled.connect(self._from_widgets)
-        form.addRow(self.head_check)
-        self.holes_check = QCheckBox("Match open eyes and mouth to the target's holes")
-        self.holes_check.setToolTip("A target with holes at the eyes or mouth (a game or sculpted head) gets the "
-                                    "template's lids and lips fitted onto their edges; off: the landmarks alone "
-                                    "place them. Scans and point clouds have no such holes.")
-        self.holes_check.toggled.connect(self._from_widgets)
-        form.addRow(self.holes_check)
-        self.expression_check = QCheckBox("Fit a face that is not neutral from the template posed like it")
-        self.expression_check.setToolTip("Parted lips, a smile or half-closed eyes are read off the landmarks and "
-                                         "the template is posed like them before the fit (when they explain "
-                                         "the landmarks well); off: always from the neutral template")
-        self.expression_check.toggled.connect(self._from_widgets)
-        form.addRow(self.expression_check)
+        self.dense_check = self._option_box(form, "Fit the dense level after the coarse one")
+        self.head_check = self._option_box(
+            form, "Fit the whole head first (ears, jaw line and skull place the face's rim)",
+            "The coarse stage's stiff steps fit the template's head level, then the face alone; off: the face "
+            "mask only (e.g. for a face-only scan)")
+        self.holes_check = self._option_box(
+            form, "Match open eyes and mouth to the target's holes",
+            "A target with holes at the eyes or mouth (a game or sculpted head) gets the template's lids and lips "
+            "fitted onto their edges; off: the landmarks alone place them. Scans and point clouds have no such "
+            "holes.")
+        self.expression_check = self._option_box(
+            form, "Fit a face that is not neutral from the template posed like it",
+            "Parted lips, a smile or half-closed eyes are read off the landmarks and the template is posed like "
+            "them before the fit (when they explain the landmarks well); off: always from the neutral template")
         self.smoothness = QComboBox()
         from faceapp.core.nonrigid import SMOOTHNESS_TERMS
 
@@ -249,6 +243,15 @@ class FitPanel(QWidget):
         buttons.addWidget(add)
         buttons.addWidget(remove)
         return row
+
+    def _option_box(self, form, label: str, tip: str = "") -> QCheckBox:
+        """A check box row of the parameters form that edits the options when toggled."""
+        box = QCheckBox(label)
+        if tip:
+            box.setToolTip(tip)
+        box.toggled.connect(self._from_widgets)
+        form.addRow(box)
+        return box
 
     # ------------------------------------------------------------------ options <-> widgets
     def show_options(self) -> None:

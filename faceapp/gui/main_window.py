@@ -840,8 +840,9 @@ class MainWindow(QMainWindow):
             self.update_steps()
             self.expression_panel.refresh()
 
+        rest = (results.report or {}).get("registration", {}).get("rest_expression")
         self._transfer_worker = start_worker(playback_job, target.mesh, results.conformed, self.template,
-                                             results.face_size, settings, on_return=done, on_error=failed,
+                                             results.face_size, settings, rest, on_return=done, on_error=failed,
                                              on_finish=finished)
 
     def show_preview(self) -> None:

@@ -109,14 +109,14 @@ class Animator:
         return self.evaluator.frame(weights[frame], out=self.buffer)
 
 
-def playback_job(mesh, conformed, template, face_size: float, settings=None):
+def playback_job(mesh, conformed, template, face_size: float, settings=None, rest=None):
     """Worker job after a fit: (TargetTransfer of every shape and AU, OpeningCut whose mesh they
     are on: ``mesh`` or its cut copy, PlaybackProxy of that mesh or None); ``settings``: the
-    project's TransferSettings."""
+    project's TransferSettings; ``rest``: the fit's ``rest_expression``."""
     from faceapp.gui.expression_panel import transfer_job
     from faceapp.session.timeline import playback_proxy
 
-    transfer, opened = transfer_job(mesh, conformed, template, face_size, settings)
+    transfer, opened = transfer_job(mesh, conformed, template, face_size, settings, rest)
     shown = opened.mesh
     proxy = playback_proxy(shown.vertices, None if shown.is_points else shown.triangles)
     return transfer, opened, proxy

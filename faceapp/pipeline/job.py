@@ -517,7 +517,7 @@ def _transfer_stage(job: _Job, state: dict, given: bool) -> str:
         transfer, opened = transfer_to_opened_target(
             target, result.dense, template, face_size=result.face_size, cut_openings=settings.cut_openings,
             method=settings.method, unfold=settings.unfold, expression_scale=settings.expression_scale,
-            units=settings.units, cancel=job.cancel)
+            units=settings.units, cancel=job.cancel, rest=result.rest_expression)
         target = opened.mesh
         cut = opened.info if settings.cut_openings else None
     if transfer.target_deltas.shape[1] != target.n_vertices:

@@ -27,6 +27,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from faceapp.core.expression_rest import rest_template
 from faceapp.core.mesh import Mesh
 
 #: the transfer is done on this template level (the registration's final level)
@@ -262,7 +263,7 @@ def template_movement_map(target: Mesh, conformed, template, *, face_size: float
 def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, method: str | None = None,
                        options=None, mapping_options=None, aus: bool = True, quality: bool = True,
                        close_lids: bool = True, unfold: bool = True, expression_scale: str = "face", units=None,
-                       cancel=None, target_sides=None, apart=None) -> TargetTransfer:
+                       cancel=None, target_sides=None, apart=None, rest=None) -> TargetTransfer:
     """Transfer every source shape (and AU) onto the target.
 
     The mapping and the target's unfolding run on the target with its coincident vertices
@@ -284,11 +285,18 @@ def transfer_to_target(target: Mesh, conformed, template, *, face_size: float, m
     target_sides : lip/lid sides known from a cut (:class:`OpeningCut` ``sides``)
     apart       : (N,) int: coincident vertices with different labels are not welded (a cut's
                   :attr:`OpeningCut.rims`); default with ``target_sides``: the side of each vertex
+    rest        : the target's own expression the registration posed the template with
+                  (``RegistrationResult.rest_expression`` or the report's; None: neutral): the
+                  source shapes are then taken from the template posed the same way, so the
+                  expressions go onto the target's own pose (measured on a face with its jaw
+                  turned 8 degrees open: relative error 0.099 -> 0.072, as for the same face
+                  neutral, 0.069)
     """
     from faceapp.core.transfer import prepare_transfer
     from faceapp.core.transfer_settings import DEFAULT_METHOD
 
     method = method or DEFAULT_METHOD
+    template = rest_template(template, rest)
     factor = expression_scale_factor(expression_scale, units, template)
     lvl = template.level(LEVEL)
     conformed = np.asarray(conformed, dtype=np.float64)
@@ -837,11 +845,12 @@ def cut_target_openings(target: Mesh, conformed, template, *, face_size: float, 
 
 
 def transfer_to_opened_target(target: Mesh, conformed, template, *, face_size: float, cut_openings: bool,
-                              **transfer_options) -> tuple[TargetTransfer, OpeningCut]:
+                              rest=None, **transfer_options) -> tuple[TargetTransfer, OpeningCut]:
     """:func:`transfer_to_target` onto ``target``, first cut open along its fused lips and lids
     when ``cut_openings`` (:func:`cut_target_openings`; the expressions are then on the cut mesh,
     ``OpeningCut.mesh``). Without the cut, or when nothing is fused, the OpeningCut holds the
-    target itself. ``transfer_options``: the keywords of :func:`transfer_to_target`."""
+    target itself. ``rest`` and ``transfer_options``: the keywords of :func:`transfer_to_target`."""
+    template = rest_template(template, rest)
     opened = (cut_target_openings(target, conformed, template, face_size=face_size) if cut_openings
               else OpeningCut(target, {}))
     transfer = transfer_to_target(opened.mesh, conformed, template, face_size=face_size,
