@@ -60,6 +60,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import ground_truth as gt  # noqa: E402
 
 from faceapp.core import quality  # noqa: E402
+from faceapp.core.expression_rest import estimate_rest_expression, rest_template  # noqa: E402
 from faceapp.core.folds import area_ratio_lookup, unfold_deviations  # noqa: E402
 from faceapp.core.transfer import TransferOptions, prepare_transfer  # noqa: E402
 from faceapp.io.template import load_template  # noqa: E402
@@ -87,13 +88,16 @@ DEFAULT_METHODS = ("copy", "paper", "sumner", "localmap", "localmap-int", "copy-
 
 def expression_scale_of(label: str, case_name: str):
     """None ("face") or, for a "-abs" label, the case's source-to-target unit factor."""
-    return float(gt.CASES[case_name][3]) if label.endswith("-abs") else None
-GROUPS = {"ict": "ICT GT meshes", "points": "noisy point clouds", "stretched": "stretched faces"}
+    return float(gt.ALL_CASES[case_name][3]) if label.endswith("-abs") else None
+GROUPS = {"ict": "ICT GT meshes", "points": "noisy point clouds", "stretched": "stretched faces",
+          "posed": "faces not neutral"}
 NARROW_TRIANGLES = 13120    # the ICT narrow face (the template's coverage) in the fan triangulation
 FACE_MATCH = 0.01           # a target point within this fraction of the face size of the ICT face
 
 
 def group_of(name: str) -> str:
+    if gt.is_posed(name):
+        return "posed"
     if name.startswith("stretch"):
         return "stretched"
     if name.startswith("points"):
@@ -119,7 +123,7 @@ class Truth:
         linear = case.transform[:3, :3]
         self.linear = linear
         self.template = source_deviations @ linear.T                        # (s, n, 3)
-        face_name = gt.CASES[case.name][0]
+        face_name = gt.ALL_CASES[case.name][0]
         identity = gt.face(face_name).vertices
         tris = ict_head_triangles()
         points = (case.mesh.vertices - case.transform[:3, 3]) @ np.linalg.inv(linear).T
@@ -183,16 +187,19 @@ def frame_error(source_neutral, conformed, linear) -> tuple[float, float]:
     return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))), similarity.scale / float(np.cbrt(np.prod(singular)))
 
 
-def conformed_of(case, template, registration: bool) -> tuple[np.ndarray, float]:
+def conformed_of(case, template, registration: bool) -> tuple[np.ndarray, float, object]:
+    """(conformed dense template, registration seconds, the target's own expression the template
+    was posed with: the registration's, or with the true positions what it would read off the
+    landmarks)."""
     if not registration:
-        return case.true_positions["dense"], 0.0
+        return case.true_positions["dense"], 0.0, estimate_rest_expression(template.coarse, case.landmarks)
     from faceapp.core.landmarks import LandmarkSet
     from faceapp.pipeline.register import run_registration
 
     landmarks = LandmarkSet(tuple(template.landmark_names), case.landmarks)
     started = time.perf_counter()
     result = run_registration(case.mesh, landmarks, None, template).result
-    return result.dense, time.perf_counter() - started
+    return result.dense, time.perf_counter() - started, result.rest_expression
 
 
 def timing(template, methods, case_name: str = "remesh50k_C", repeats: int = 3) -> int:
@@ -248,7 +255,7 @@ def main(argv=None) -> int:
     source = np.asarray(level.deviations, dtype=np.float64)
     ict = ict_shape_deviations(names)
     source_ratios = area_ratio_lookup(level.neutral, source, level.triangles, NEAR_FOLDS)
-    case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick)
+    case_names = args.cases.split(",") if args.cases else gt.case_names(args.quick, posed=not args.quick)
     rows, frames = [], {}
     print(f"{'case':24s} {'method':14s} {'rel tpl':>8s} {'rel map':>8s} {'p95 map':>8s} {'p99 map':>8s} "
           f"{'rel unf':>8s} {'folds tpl':>9s} {'folds tgt':>9s} {'blink':>6s} {'closed':>6s} {'ms/shape':>9s} "
@@ -257,18 +264,19 @@ def main(argv=None) -> int:
     for case_name in case_names:
         case = gt.make_case(case_name, template)
         truth = Truth(case, template, source, ict)
-        conformed, reg_seconds = conformed_of(case, template, args.registration)
+        conformed, reg_seconds, rest = conformed_of(case, template, args.registration)
+        source_neutral = rest_template(template, rest).dense.neutral   # the pipeline's source (posed faces)
         started = time.perf_counter()
         movement = template_movement_map(case.mesh, conformed, template, face_size=case.face_size)
         map_seconds = time.perf_counter() - started
-        frames[case_name] = frame_error(level.neutral, conformed, case.transform[:3, :3])
+        frames[case_name] = frame_error(source_neutral, conformed, case.transform[:3, :3])
         for label in methods:
             t0 = time.perf_counter()
             if label == ORACLE:
                 deviations = truth.template.copy()
             else:
                 method, options = METHOD_VARIANTS[label]
-                transfer = prepare_transfer(method, level.neutral, conformed, level.triangles, level.rim, options,
+                transfer = prepare_transfer(method, source_neutral, conformed, level.triangles, level.rim, options,
                                             expression_scale_of(label, case_name))
                 t0 = time.perf_counter()
                 deviations = transfer.apply(source)
@@ -317,7 +325,7 @@ def main(argv=None) -> int:
             print(f"{title:20s} {label:14s} {mean['rel_tpl']:8.4f} {mean['rel_map']:8.4f} {mean['p99']:8.4f} "
                   f"{worst:9.4f} {mean['rel_unf']:8.4f} {folds:>11s} {target_folds:>11s} {mean['blink']:6.3f} "
                   f"{mean['blink_closed']:6.3f}")
-    faces = sorted({gt.CASES[r["case"]][0] for r in rows})
+    faces = sorted({gt.ALL_CASES[r["case"]][0] for r in rows})
     print()
     print("by identity (mean rel map over its cases; faces C and E are 10% smaller / 14% larger than the "
           "template,\nand the ground truth keeps ICT's expressions at their size in cm: '-abs' is that assumption)")
@@ -325,7 +333,7 @@ def main(argv=None) -> int:
     for label in methods:
         cells = []
         for face in faces:
-            sel = [r["rel_map"] for r in rows if r["method"] == label and gt.CASES[r["case"]][0] == face]
+            sel = [r["rel_map"] for r in rows if r["method"] == label and gt.ALL_CASES[r["case"]][0] == face]
             cells.append(f"{np.mean(sel):7.4f}" if sel else f"{'-':>7s}")
         print(f"{label:14s} " + " ".join(cells))
     print()
