@@ -373,6 +373,12 @@ def refined_view(estimate: ViewEstimate, size: int, fill: float = 0.5) -> OrthoV
     return OrthoView.looking(center, -out_axis, up_axis, extent / (fill * size), size, distance)
 
 
+#: :func:`search_views`: the kept view turned over replaces it when it detects this many times
+#: better (measured: 1.42 for a face with an open mouth found upside down; a face the detector
+#: reads either way up scores alike)
+UPSIDE_DOWN_MARGIN = 1.2
+
+
 def search_views(observer: Observer, vertices, surface, canonical, *, size: int = 320,
                  min_quality: float = 0.3, try_quality: float = 0.1, good_enough: float = 0.6,
                  max_turn_degrees: float = 50.0, max_jump: float = 0.12, max_views: int = 60,
@@ -388,8 +394,8 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
        zoomed onto the face;
     3. the search stops at the first refined view of ``good_enough`` quality, else keeps the
        best after all candidates (at most ``max_views`` renderings); the kept view is also
-       observed upside down, and kept that way when it detects better (a face with an open
-       mouth can be found upside down);
+       observed upside down, and kept that way when it detects clearly better
+       (:data:`UPSIDE_DOWN_MARGIN`; a face with an open mouth can be found upside down);
     4. the kept view and ``jitter_views`` views turned by ``jitter_degrees`` around it are
        merged (:func:`view_consensus`); their spread measures how well each point is
        determined (measured: 2 turned views, left and right, are as accurate as 4 and the
@@ -449,7 +455,7 @@ def search_views(observer: Observer, vertices, surface, canonical, *, size: int 
     views += 1
     if turned is not None:
         other = estimate_view(turned, surface, canonical)
-        if other.quality > chosen.quality:
+        if other.quality > UPSIDE_DOWN_MARGIN * chosen.quality:
             log.append(f"the view upside down scores higher ({other.observation.score:.3f}, frontality "
                        f"{other.frontality:.3f}): the face was found upside down; kept turned over")
             chosen, first = other, None
