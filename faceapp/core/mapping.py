@@ -426,19 +426,29 @@ def opening_regions(vertices, triangles, opening_sides: dict, zone: float, ratio
     return out
 
 
+def _motion_gaps(shape, motion, points, moved, loops) -> list[FloatArray]:
+    """For each loop ((k,) int template vertices), (m,) float: how far the motion ``moved`` (m, 3)
+    of ``points`` (m, 3) is from that of the loop vertex nearest each point (``motion`` (n, 3)
+    on the template ``shape``)."""
+    from scipy.spatial import cKDTree
+
+    gaps = []
+    for loop in loops:
+        loop = np.asarray(loop, dtype=np.int64)
+        _, nearest = cKDTree(shape[loop]).query(points)
+        gaps.append(np.linalg.norm(moved - motion[loop[nearest]], axis=1))
+    return gaps
+
+
 def _moves_like_upper(vertices, motion, upper, lower, corners, near, above) -> BoolArray:
     """(n,) bool ``above`` with the ``near`` vertices decided by their motion (n, 3): each moves
     more like its spatially nearest upper loop vertex than like its nearest lower one."""
-    from scipy.spatial import cKDTree
-
     d = np.asarray(motion, dtype=np.float64)
     ids = np.flatnonzero(near)
-    gaps = []
-    for loop in (np.setdiff1d(upper, corners), np.setdiff1d(lower, corners)):
-        _, nearest = cKDTree(vertices[loop]).query(vertices[ids])
-        gaps.append(np.linalg.norm(d[ids] - d[loop[nearest]], axis=1))
+    up, low = _motion_gaps(vertices, d, vertices[ids], d[ids],
+                           (np.setdiff1d(upper, corners), np.setdiff1d(lower, corners)))
     out = above.copy()
-    out[ids] = gaps[0] < gaps[1]
+    out[ids] = up < low
     return out
 
 
@@ -647,8 +657,6 @@ def _torn_triangles(shape, f, opening_sides, regions, opening_motion, clear: flo
     nearer than like the lower), another like the lower, and they differ by more than
     :data:`TORN_SPREAD` of the loop's largest motion. A target vertex landing there would take a
     blend of both lips."""
-    from scipy.spatial import cKDTree
-
     out = {}
     for opening, motion in opening_motion.items():
         up_name, low_name = f"{opening}_upper", f"{opening}_lower"
@@ -660,14 +668,11 @@ def _torn_triangles(shape, f, opening_sides, regions, opening_motion, clear: flo
         zone = np.union1d(regions[up_name], regions[low_name])
         corners = f[zone]                                                     # (z, 3)
         ids = np.unique(corners)
-        gaps = []
-        for loop in (upper, lower):
-            _, nearest = cKDTree(shape[loop]).query(shape[ids])
-            gaps.append(np.linalg.norm(d[ids] - d[loop[nearest]], axis=1))
+        up, low = _motion_gaps(shape, d, shape[ids], d[ids], (upper, lower))
         like_up = np.zeros(len(shape), bool)
         like_low = np.zeros(len(shape), bool)
-        like_up[ids] = gaps[0] < clear * gaps[1]
-        like_low[ids] = gaps[1] < clear * gaps[0]
+        like_up[ids] = up < clear * low
+        like_low[ids] = low < clear * up
         moved = d[corners]
         spread = np.max([np.linalg.norm(moved[:, a] - moved[:, b], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))],
                         axis=0)
@@ -684,8 +689,6 @@ def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float 
     (``opening_motion[opening]`` (n, 3)) is nearer than ``clear`` times its distance to the other
     side's: compared with the nearest loop vertex of each side (on the template ``shape``).
     """
-    from scipy.spatial import cKDTree
-
     out = {}
     centroids = shape[f].mean(axis=1)
     for opening, motion in opening_motion.items():
@@ -694,14 +697,10 @@ def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float 
             continue
         d = np.asarray(motion, dtype=np.float64)
         zone = np.union1d(regions[up_name], regions[low_name])
-        moved = d[f[zone]].mean(axis=1)
-        gaps = []
-        for name in (up_name, low_name):
-            loop = np.asarray(opening_sides[name], dtype=np.int64)
-            _, nearest = cKDTree(shape[loop]).query(centroids[zone])
-            gaps.append(np.linalg.norm(moved - d[loop[nearest]], axis=1))
-        out[up_name] = zone[gaps[0] < clear * gaps[1]]
-        out[low_name] = zone[gaps[1] < clear * gaps[0]]
+        up, low = _motion_gaps(shape, d, centroids[zone], d[f[zone]].mean(axis=1),
+                               (opening_sides[up_name], opening_sides[low_name]))
+        out[up_name] = zone[up < clear * low]
+        out[low_name] = zone[low < clear * up]
     return out
 
 
