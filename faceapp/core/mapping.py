@@ -483,11 +483,12 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
                         of the cut); they get that side whatever the geometry says
     opening_motion    : {"mouth": (n, 3) float, ...} the template's deviation of a shape that moves
                         one side of the opening far more than the other (jawOpen, a blink). On a
-                        mesh target it tells the template's two lips apart where they touch: the
-                        skin that is about as near to either loop (near the corners) goes with
-                        the side it moves like, and the triangles that join the lips deep in a
-                        corner (:func:`_torn_triangles`) are neither's, so no target vertex takes
-                        a blend of both lips. A vertex with a ``target_sides`` side does not land
+                        mesh target, for an opening the motion opens (the mouth, :func:`_opens`),
+                        it tells the template's two lips apart where they touch: the skin that
+                        is about as near to either loop (near the corners) goes with the side it
+                        moves like, and the triangles that join the lips deep in a corner
+                        (:func:`_torn_triangles`) are neither's, so no target vertex takes a
+                        blend of both lips. A vertex with a ``target_sides`` side does not land
                         where the template moves like the other side's loop.
     """
     options = options or MappingOptions()
@@ -569,9 +570,14 @@ def movement_map(target_vertices, conformed, triangles, *, target_normals=None, 
         shape = q if template_neutral is None else as_finite_points(template_neutral, "template_neutral")
         if shape.shape != q.shape:
             raise ValueError("template_neutral must have the shape of conformed")
-        # on a mesh, where the lips touch, the template's lips are told apart by how they move (a
-        # cloud's points near the contact are too noisy to take one lip or the other: they blend)
-        motion = opening_motion if target_edges is not None else None
+        # on a mesh, where the lips touch, the template's lips are told apart by how they move
+        # when the mouth opens (a cloud's points near the contact are too noisy to take one lip
+        # or the other, and under a blink the lids meet at the eye's corners: both blend)
+        motion = None
+        if opening_motion and target_edges is not None:
+            motion = {opening: m for opening, m in opening_motion.items()
+                      if _opens(shape, np.asarray(m, dtype=np.float64), np.asarray(opening_sides[f"{opening}_upper"]),
+                                np.asarray(opening_sides[f"{opening}_lower"]))} or None
         regions = opening_regions(shape, f, opening_sides, options.opening_zone, ratio=1.0, motion=motion)
         # triangles joining the two lips where they touch (deep in a mouth corner) are neither's
         torn = _torn_triangles(shape, f, opening_sides, regions, motion) if motion else {}
@@ -680,6 +686,17 @@ def _torn_triangles(shape, f, opening_sides, regions, opening_motion, clear: flo
         torn = like_up[corners].any(axis=1) & like_low[corners].any(axis=1) & (spread > TORN_SPREAD * scale)
         out[opening] = zone[torn]
     return out
+
+
+def _opens(shape, motion, upper, lower) -> bool:
+    """Whether ``motion`` (n, 3) moves an opening's two sides apart (jawOpen), not together (a
+    blink): the mean distance of the upper loop's vertices to the lower loop grows."""
+    from scipy.spatial import cKDTree
+
+    def gap(points):
+        return float(cKDTree(points[lower]).query(points[upper])[0].mean())
+
+    return gap(shape + motion) > gap(shape)
 
 
 def _moving_like(shape, f, opening_sides, regions, opening_motion, clear: float = 0.5) -> dict:
