@@ -302,3 +302,21 @@ def test_jaw_opening_moves_each_lip_alone_near_the_mouth_corners(level, template
             worst[label] = float(np.linalg.norm(mapping.apply(jaw) - true, axis=1)[lips].max()) / largest
         assert worst["plain"] > 0.25, "the case does not test anything"
         assert worst["motion"] < 0.2, (shift, worst)
+
+
+def test_a_blink_does_not_relabel_the_eyes(level, template):
+    """Only the shape that opens an opening (jawOpen) labels its sides by motion: a blink brings
+    the lids together, and at the eye's corners, where they meet, the plain split stays."""
+    from faceapp.pipeline.transfer import opening_motion
+
+    mesh = ict_neutral_mesh()
+    motion = opening_motion(template)
+    kwargs = dict(opening_sides=level.opening_sides, template_neutral=level.neutral)
+    every = mesh_movement_map(mesh, level.neutral, level.triangles, opening_motion=motion, **kwargs)
+    mouth = mesh_movement_map(mesh, level.neutral, level.triangles, opening_motion={"mouth": motion["mouth"]}, **kwargs)
+    plain = mesh_movement_map(mesh, level.neutral, level.triangles, **kwargs)
+    assert set(motion) == {"mouth", "eye_L", "eye_R"}
+    assert (every.weights != mouth.weights).nnz == 0
+    for eye in ("eye_L_upper", "eye_L_lower", "eye_R_upper", "eye_R_lower"):
+        np.testing.assert_array_equal(every.sides[eye], plain.sides[eye])
+    assert (every.weights != plain.weights).nnz > 0          # the mouth's corners did change
