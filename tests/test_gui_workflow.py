@@ -842,7 +842,8 @@ def test_a_head_with_eyes_and_teeth_is_fitted_again_to_its_skin(qtbot, tmp_path,
 
 def test_a_face_with_its_jaw_open_is_fitted_from_the_template_posed_like_it(qtbot, tmp_path):
     """A face whose jaw is turned 10 degrees open: after the fit the Fit panel says the face is
-    not neutral and which expression the template was posed with."""
+    not neutral and which expression the template was posed with; the expressions come from the
+    template posed the same way, also after the project is saved and opened again."""
     import sys
 
     from faceapp.core.landmarks import LandmarkSet
@@ -880,5 +881,15 @@ def test_a_face_with_its_jaw_open_is_fitted_from_the_template_posed_like_it(qtbo
             return np.abs(similarity_from_points(source, used).apply(source) - used).max()
 
         assert apart(posed_template(template, rest["weights"]).dense.neutral) < 1e-6 < apart(template.dense.neutral)
+        # a saved project reopens with the same expressions (the fit's pose comes back with it)
+        wait_until(lambda: win.project.expression_deltas is not None, timeout=120)
+        path = win.save_project(tmp_path / "open-jaw.faceapp")
+        other = new_window(qtbot, tmp_path)
+        try:
+            assert other.open_file(path)
+            wait_until(lambda: other.project.expression_deltas is not None, timeout=300)
+            np.testing.assert_allclose(other.project.expression_deltas, win.project.expression_deltas, atol=1e-5)
+        finally:
+            close_window(other)
     finally:
         close_window(win)
