@@ -865,6 +865,8 @@ def test_a_face_with_its_jaw_open_is_fitted_from_the_template_posed_like_it(qtbo
     QTest.qWaitForWindowExposed(win)
     try:
         assert win.open_file(target) and win.load_landmarks(landmarks)
+        win.select_step("fit")
+        assert "The face looks not neutral (jawOpen" in win.fit_panel.status.text()    # before the fit
         fit_watching_progress(win)
         rest = win.project.results.report["registration"]["rest_expression"]
         assert rest["applied"] and rest["weights"]["jawOpen"] > 0.15

@@ -337,8 +337,21 @@ class FitPanel(QWidget):
         elif self.project.results is not None:
             self.status.setText("Fitted. Run again after changing landmarks or parameters.")
         else:
-            self.status.setText("Ready to fit: every landmark is placed.")
+            self.status.setText("Ready to fit: every landmark is placed." + self._expression_hint())
         self._show_summary()
+
+    def _expression_hint(self) -> str:
+        """" The face looks not neutral (...)": what the fit will start from, or ""."""
+        from faceapp.pipeline.register import expected_rest_expression
+
+        try:
+            rest = expected_rest_expression(self.project.landmark_set(), self.window.template, self.project.options)
+        except ValueError:              # landmarks the fit itself would refuse (it says why)
+            return ""
+        if rest is None or not rest.applied:
+            return ""
+        shapes = ", ".join(f"{name} {weight:.2f}" for name, weight in rest.weights.items())
+        return f" The face looks not neutral ({shapes}): the fit starts from the template posed like it."
 
     def _show_summary(self) -> None:
         results = self.project.results

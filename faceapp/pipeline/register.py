@@ -180,6 +180,35 @@ def template_to_target(vertices: np.ndarray, index) -> tuple[np.ndarray, np.ndar
     return template_to_target_errors(vertices, index)
 
 
+def fit_weights(landmarks, names, options):
+    """(44,) float: each landmark's weight in the fit from its confidence (None: all placed ones
+    weigh 1; :func:`faceapp.core.nonrigid.landmark_confidence_weights`)."""
+    from faceapp.core.landmarks import SOURCE_USER
+    from faceapp.core.nonrigid import landmark_confidence_weights
+
+    if landmarks.confidence is None:
+        return None
+    lookup = dict(zip(landmarks.names, landmarks.confidence))
+    by_user = set() if landmarks.sources is None else {
+        n for n, source in zip(landmarks.names, landmarks.sources) if source == SOURCE_USER}
+    return landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor,
+                                       options.proposed_landmark_weight, [n in by_user for n in names])
+
+
+def expected_rest_expression(landmarks, template, options=None):
+    """The expression the fit would read off these landmarks and start from
+    (:func:`faceapp.core.expression_rest.estimate_rest_expression`), or None when the option is
+    off or a landmark is missing; cheap (landmarks only), for saying so before the fit."""
+    from faceapp.core.expression_rest import estimate_rest_expression
+    from faceapp.core.nonrigid import RegistrationOptions
+
+    options = options or RegistrationOptions()
+    names = tuple(template.landmark_names)
+    if not options.expression_rest or landmarks.missing(names):
+        return None
+    return estimate_rest_expression(template.coarse, landmarks.as_array(names), fit_weights(landmarks, names, options))
+
+
 def register_target(target, landmarks, options=None, template=None, *, load_seconds: float = 0.0,
                     landmarks_path=None, use_confidence: bool = True, surface=None):
     """Validate, register and measure; a generator of RegistrationSteps returning a TargetRegistration.
@@ -200,8 +229,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
     from faceapp.core.expression_rest import rest_template
-    from faceapp.core.landmarks import SOURCE_USER
-    from faceapp.core.nonrigid import RegistrationOptions, landmark_confidence_weights, register_iter
+    from faceapp.core.nonrigid import RegistrationOptions, register_iter
     from faceapp.core.steps import restepped
 
     started = time.perf_counter()
@@ -223,13 +251,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     layout = layout_warning(template, positions)
     if layout:
         warnings.append(layout)
-    weights = None
-    if use_confidence and landmarks.confidence is not None:
-        lookup = dict(zip(landmarks.names, landmarks.confidence))
-        by_user = set() if landmarks.sources is None else {
-            n for n, source in zip(landmarks.names, landmarks.sources) if source == SOURCE_USER}
-        weights = landmark_confidence_weights([lookup[n] for n in names], options.confidence_floor,
-                                              options.proposed_landmark_weight, [n in by_user for n in names])
+    weights = fit_weights(landmarks, names, options) if use_confidence else None
     result = yield from register_iter(index, positions, template, options, landmark_weights=weights)
     first_pass = None
     skin = None if mesh.is_points else skin_surface(mesh, result.dense, template, result.face_size)
