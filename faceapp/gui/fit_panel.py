@@ -342,7 +342,7 @@ class FitPanel(QWidget):
 
     def _expression_hint(self) -> str:
         """" The face looks not neutral (...)": what the fit will start from, or ""."""
-        from faceapp.pipeline.register import expected_rest_expression
+        from faceapp.pipeline.register import expected_rest_expression, shape_weights_text
 
         try:
             rest = expected_rest_expression(self.project.landmark_set(), self.window.template, self.project.options)
@@ -350,8 +350,8 @@ class FitPanel(QWidget):
             return ""
         if rest is None or not rest.applied:
             return ""
-        shapes = ", ".join(f"{name} {weight:.2f}" for name, weight in rest.weights.items())
-        return f" The face looks not neutral ({shapes}): the fit starts from the template posed like it."
+        return (f" The face looks not neutral ({shape_weights_text(rest.weights)}): the fit starts from the "
+                "template posed like it.")
 
     def _show_summary(self) -> None:
         results = self.project.results

@@ -352,13 +352,18 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
                               target_errors=back, target_covered=back_covered)
 
 
+def shape_weights_text(weights: dict) -> str:
+    """"jawOpen 0.23, mouthFunnel 0.49" of {shape: weight}."""
+    return ", ".join(f"{name} {weight:.2f}" for name, weight in weights.items())
+
+
 def rest_expression_text(registration_report: dict) -> str | None:
     """One line on the target's own expression the fit started from (``report["registration"]``),
     or None for a face fitted from the neutral template."""
     rest = registration_report.get("rest_expression")
     if not rest or not rest.get("applied"):
         return None
-    shapes = ", ".join(f"{name} {weight:.2f}" for name, weight in rest["weights"].items())
+    shapes = shape_weights_text(rest["weights"])
     return (f"the face is not neutral: fitted from the template posed like it ({shapes}; it explains "
             f"{100 * (1 - rest['residual_ratio']):.0f}% of the landmarks' departure from the neutral template)")
 
