@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from faceapp.core import metrics
-from faceapp.core.expression_rest import (MAX_RESIDUAL_RATIO, estimate_rest_expression, expression, posed_template,
-                                          rest_template)
+from faceapp.core.expression_rest import (MAX_RESIDUAL_RATIO, estimate_rest_expression, posed_template, rest_template,
+                                          weighted_shapes)
 from faceapp.core.landmarks import LandmarkSet
 from faceapp.core.rigid import Similarity
 from faceapp.io.landmarks import write_landmarks
@@ -32,7 +32,7 @@ def _moved(points, seed: int):
 def test_the_template_posed_with_its_own_shapes_is_read_back(template):
     coarse = template.coarse
     weights = {"jawOpen": 0.4, "mouthSmile_L": 0.3, "mouthSmile_R": 0.3}
-    landmarks = _moved(coarse.landmark_positions(np.asarray(coarse.neutral) + expression(coarse, weights)), 1)
+    landmarks = _moved(coarse.landmark_positions(np.asarray(coarse.neutral) + weighted_shapes(coarse, weights)), 1)
     rest = estimate_rest_expression(coarse, landmarks)
     assert rest.applied and rest.residual_ratio < 0.3
     # damped: the jaw shares what the landmarks see of it with the lip funnel

@@ -127,7 +127,8 @@ def posed_template(template, weights: dict):
     levels = {}
     for name in ("coarse", "dense"):
         level = getattr(template, name)
-        levels[name] = replace(level, neutral=np.asarray(level.neutral, dtype=np.float64) + expression(level, weights))
+        neutral = np.asarray(level.neutral, dtype=np.float64)
+        levels[name] = replace(level, neutral=neutral + weighted_shapes(level, weights))
     head = getattr(template, "head", None)
     if head is not None and template.head_to_coarse is not None:
         deviation = _head_deviation(template, levels["coarse"].neutral - np.asarray(template.coarse.neutral))
@@ -152,7 +153,7 @@ def rest_template(template, rest):
     return posed_template(template, applied_weights(rest))
 
 
-def expression(level, weights: dict) -> FloatArray:
+def weighted_shapes(level, weights: dict) -> FloatArray:
     """(n, 3) float: the weighted sum of a level's shapes ({shape: weight})."""
     names = list(level.shape_names)
     out = np.zeros(np.shape(level.neutral))
