@@ -124,11 +124,8 @@ def posed_template(template, weights: dict):
     deviation, extended smoothly over the rest of the head (:func:`_head_deviation`)."""
     if not weights:
         return template
-    levels = {}
-    for name in ("coarse", "dense"):
-        level = getattr(template, name)
-        neutral = np.asarray(level.neutral, dtype=np.float64)
-        levels[name] = replace(level, neutral=neutral + weighted_shapes(level, weights))
+    levels = {name: replace(getattr(template, name), neutral=posed_neutral(getattr(template, name), weights))
+              for name in ("coarse", "dense")}
     head = getattr(template, "head", None)
     if head is not None and template.head_to_coarse is not None:
         deviation = _head_deviation(template, levels["coarse"].neutral - np.asarray(template.coarse.neutral))
@@ -151,6 +148,12 @@ def rest_template(template, rest):
     """The template a registration fitted: posed like the target when ``rest`` (see
     :func:`applied_weights`) was applied, else the template itself."""
     return posed_template(template, applied_weights(rest))
+
+
+def posed_neutral(level, weights: dict) -> FloatArray:
+    """(n, 3) float: one level's neutral with ``weights`` ({shape: weight}) of its shapes applied
+    (what :func:`posed_template` gives that level, without posing the others)."""
+    return np.asarray(level.neutral, dtype=np.float64) + weighted_shapes(level, weights)
 
 
 def weighted_shapes(level, weights: dict) -> FloatArray:

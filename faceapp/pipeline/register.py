@@ -228,7 +228,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
     """
     from faceapp.core import metrics
     from faceapp.core.correspondence import SurfaceIndex
-    from faceapp.core.expression_rest import rest_template
+    from faceapp.core.expression_rest import applied_weights, posed_neutral
     from faceapp.core.nonrigid import RegistrationOptions, register_iter
     from faceapp.core.steps import restepped
 
@@ -276,7 +276,7 @@ def register_target(target, landmarks, options=None, template=None, *, load_seco
             reverse = metrics.error_summary(back[back_covered], size)
     # folds and deformation against the rest the fit started from (the template posed like the
     # target's own expression, when it has one: the expression's own shape is not the fit's)
-    rest_neutral = np.asarray(rest_template(template, result.rest_expression).dense.neutral, dtype=np.float64)
+    rest_neutral = posed_neutral(template.dense, applied_weights(result.rest_expression))
     flipped = metrics.flipped_triangles(rest_neutral, result.dense, template.dense.triangles)
     rest = result.affine.apply(rest_neutral)
     moved = np.linalg.norm(result.dense - rest, axis=1) / size
