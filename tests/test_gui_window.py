@@ -133,6 +133,8 @@ def test_a_point_cloud_is_drawn(window, make_file):
     ("broken.obj", "v 1 2\nf 1 2 3\n", "line 1"),
     ("missing.obj", None, "no such file"),
     ("mesh.xyz", "1 2 3\n", "format"),
+    ("empty.obj", "", "empty"),
+    ("nan.obj", "v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "nan"),
 ])
 def test_a_bad_file_shows_the_reason_and_the_window_stays_up(window, qtbot, make_file, tmp_path,
                                                              target_file, name, content, reason):
